@@ -1,0 +1,209 @@
+"""Model sizes: frozen dataclasses and named presets (tiny, small, base, navid_7b).
+
+Nothing reads global state: a preset is looked up by name and fields are overridden
+with `dataclasses.replace` (CLI flags `--set llm.depth=4` go through `override`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax.numpy as jnp
+
+# Special tokens of the NaVid prompt; each is a single id in every tokenizer.
+SPECIAL_TOKENS = ('<pad>', '<s>', '</s>', '<unk>', '<HIS>', '</HIS>', '<OBS>', '</OBS>',
+                  '<NAV>', '<IMG_SEP>', '<FRAME>')
+
+
+@dataclasses.dataclass(frozen=True)
+class VisionConfig:
+  """EVA-CLIP-style ViT. `depth` is the number of blocks run (NaVid: 39 of ViT-g's 40)."""
+  image_size: int = 224
+  patch_size: int = 14
+  width: int = 1408
+  depth: int = 39
+  heads: int = 16
+  mlp_dim: int = 6144
+  norm_eps: float = 1e-6
+
+  def __post_init__(self):
+    if self.image_size % self.patch_size:
+      raise ValueError(f'image_size {self.image_size} must be a multiple of patch_size {self.patch_size}')
+    if self.width % self.heads:
+      raise ValueError(f'vision width {self.width} must be divisible by heads {self.heads}')
+
+  @property
+  def grid(self) -> int:
+    return self.image_size // self.patch_size
+
+  @property
+  def num_patches(self) -> int:
+    return self.grid * self.grid
+
+
+@dataclasses.dataclass(frozen=True)
+class QFormerConfig:
+  """BERT-style Q-Former (InstructBLIP layout): queries + instruction text share self-attention,
+  queries cross-attend to patch features every `cross_every` layers."""
+  width: int = 768
+  depth: int = 12
+  heads: int = 12
+  mlp_dim: int = 3072
+  num_queries: int = 32
+  cross_every: int = 2
+  vocab_size: int = 30522      # its own text embedding table (BERT's for real weights)
+  max_text_len: int = 512      # absolute position embeddings
+  norm_eps: float = 1e-12
+
+
+@dataclasses.dataclass(frozen=True)
+class LLMConfig:
+  """LLaMA-style decoder."""
+  vocab_size: int = 32000 + len(SPECIAL_TOKENS)
+  width: int = 4096
+  depth: int = 32
+  heads: int = 32
+  kv_heads: int = 32
+  mlp_dim: int = 11008
+  rope_theta: float = 10000.0
+  max_len: int = 4096
+  norm_eps: float = 1e-5
+  tie_embeddings: bool = False
+
+  def __post_init__(self):
+    if self.width % self.heads:
+      raise ValueError(f'llm width {self.width} must be divisible by heads {self.heads}')
+    if self.heads % self.kv_heads:
+      raise ValueError(f'heads {self.heads} must be a multiple of kv_heads {self.kv_heads}')
+
+  @property
+  def head_dim(self) -> int:
+    return self.width // self.heads
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionConfig:
+  """Language actions: forward in `forward_cm` steps, turns in `turn_deg` steps,
+  at most `max_primitives` primitives per action (the public code's 3)."""
+  forward_cm: int = 25
+  turn_deg: int = 15
+  max_primitives: int = 3
+
+  def __post_init__(self):
+    if self.turn_deg <= 0 or 360 % self.turn_deg:
+      raise ValueError(f'turn_deg must be a positive divisor of 360, got {self.turn_deg}')
+    if self.max_primitives < 1:
+      raise ValueError(f'max_primitives must be >= 1, got {self.max_primitives}')
+
+
+@dataclasses.dataclass(frozen=True)
+class NaVidConfig:
+  vision: VisionConfig = VisionConfig()
+  qformer: QFormerConfig = QFormerConfig()
+  llm: LLMConfig = LLMConfig()
+  actions: ActionConfig = ActionConfig()
+  current_grid: int = 8          # current frame -> current_grid^2 tokens (64)
+  history_grid: int = 2          # each history frame -> history_grid^2 tokens (4)
+  use_context_token: bool = True # paper eq. 2 instruction-queried token; False = public code
+  use_image_sep: bool = False    # public code: <IMG_SEP> between history frames
+  use_nav_token: bool = True     # ablation: no <NAV>
+  use_his_obs_tokens: bool = True  # ablation: no <HIS></HIS><OBS></OBS>
+  history_capacity: int = 64     # frames kept in the history window (ring buffer)
+  max_instruction_len: int = 96  # tokens; longer instructions keep their end
+  max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
+  dtype: str = 'float32'         # compute dtype; params stay fp32
+  remat: bool = False            # rematerialise LLM blocks in training
+
+  def __post_init__(self):
+    g = self.vision.grid
+    for name in ('current_grid', 'history_grid'):
+      v = getattr(self, name)
+      if v < 1 or g % v:
+        raise ValueError(f'{name}={v} must divide the patch grid {g}')
+    if self.dtype not in ('float32', 'bfloat16', 'float16'):
+      raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'float16', got {self.dtype!r}")
+
+  @property
+  def compute_dtype(self) -> Any:
+    return jnp.dtype(self.dtype)
+
+  @property
+  def tokens_per_history_frame(self) -> int:
+    return self.history_grid ** 2 + int(self.use_context_token) + int(self.use_image_sep)
+
+  @property
+  def tokens_per_current_frame(self) -> int:
+    return self.current_grid ** 2 + int(self.use_context_token)
+
+
+PRESETS: dict[str, NaVidConfig] = {
+    # CI: seconds on a CPU.
+    'tiny': NaVidConfig(
+        vision=VisionConfig(image_size=32, patch_size=8, width=32, depth=2, heads=2, mlp_dim=64),
+        qformer=QFormerConfig(width=32, depth=2, heads=2, mlp_dim=64, num_queries=4,
+                              cross_every=2, vocab_size=512, max_text_len=128),
+        llm=LLMConfig(vocab_size=512, width=64, depth=2, heads=4, kv_heads=2, mlp_dim=128,
+                      rope_theta=10000.0, max_len=2048),
+        current_grid=4, history_grid=2, history_capacity=16, max_instruction_len=48,
+        max_answer_len=12),
+    # One GPU, about 35M parameters, 64 px frames.
+    'small': NaVidConfig(
+        vision=VisionConfig(image_size=64, patch_size=8, width=256, depth=6, heads=4, mlp_dim=1024),
+        qformer=QFormerConfig(width=256, depth=2, heads=4, mlp_dim=1024, num_queries=8,
+                              cross_every=2, vocab_size=2048, max_text_len=128),
+        llm=LLMConfig(vocab_size=2048, width=512, depth=8, heads=8, kv_heads=4, mlp_dim=1408,
+                      rope_theta=10000.0, max_len=4096),
+        current_grid=4, history_grid=2, history_capacity=64, max_instruction_len=96),
+    # Larger single-GPU model, 112 px frames.
+    'base': NaVidConfig(
+        vision=VisionConfig(image_size=112, patch_size=14, width=384, depth=8, heads=6, mlp_dim=1536),
+        qformer=QFormerConfig(width=384, depth=4, heads=6, mlp_dim=1536, num_queries=16,
+                              cross_every=2, vocab_size=8192, max_text_len=256),
+        llm=LLMConfig(vocab_size=8192, width=768, depth=12, heads=12, kv_heads=4, mlp_dim=2048,
+                      rope_theta=10000.0, max_len=4096),
+        current_grid=8, history_grid=2, history_capacity=128, max_instruction_len=128),
+    # The paper's model: EVA-CLIP ViT-g/14 (39 blocks), BERT-base Q-Former, Vicuna-7B v1.5.
+    'navid_7b': NaVidConfig(
+        vision=VisionConfig(), qformer=QFormerConfig(), llm=LLMConfig(),
+        current_grid=8, history_grid=2, history_capacity=400, max_instruction_len=256,
+        dtype='bfloat16', remat=True),
+}
+
+
+def get_config(name: str = 'tiny', **overrides) -> NaVidConfig:
+  """Preset by name, top-level fields replaced by `overrides`."""
+  if name not in PRESETS:
+    raise ValueError(f'unknown preset {name!r}; expected one of {sorted(PRESETS)}')
+  return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def override(cfg: Any, assignments: list[str]) -> Any:
+  """Apply 'a.b=value' strings to a nested frozen dataclass; values parsed by field type."""
+  for item in assignments:
+    if '=' not in item:
+      raise ValueError(f'override {item!r} must look like field.sub=value')
+    path, raw = item.split('=', 1)
+    cfg = _set(cfg, path.split('.'), raw, item)
+  return cfg
+
+
+def _set(obj: Any, path: list[str], raw: str, item: str) -> Any:
+  names = {f.name: f for f in dataclasses.fields(obj)}
+  if path[0] not in names:
+    raise ValueError(f'override {item!r}: {type(obj).__name__} has no field {path[0]!r}; '
+                     f'expected one of {sorted(names)}')
+  cur = getattr(obj, path[0])
+  if len(path) > 1:
+    return dataclasses.replace(obj, **{path[0]: _set(cur, path[1:], raw, item)})
+  if isinstance(cur, bool):
+    if raw.lower() not in ('true', 'false', '1', '0'):
+      raise ValueError(f'override {item!r}: expected a boolean, got {raw!r}')
+    val: Any = raw.lower() in ('true', '1')
+  elif isinstance(cur, (int, float, str)):
+    try:
+      val = type(cur)(raw)
+    except ValueError:
+      raise ValueError(f'override {item!r}: expected {type(cur).__name__}, got {raw!r}') from None
+  else:
+    raise ValueError(f'override {item!r}: field {path[0]!r} is not a scalar')
+  return dataclasses.replace(obj, **{path[0]: val})

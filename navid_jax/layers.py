@@ -1,0 +1,134 @@
+"""Shared pure pieces: norms, RoPE, the one attention function, MLPs.
+
+Axis legend: B batch, T query tokens, S key tokens, N query heads, K kv heads,
+G query groups (N = K * G), H head dim, D width, F mlp hidden.
+
+Every attention in the project (ViT, Q-Former, LLM) goes through `attention`.
+Parameters are fp32; activations run in the caller's compute dtype; attention
+logits and softmax run in fp32.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+NEG_INF = -1e30
+
+
+def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
+              mask_BTS: jax.Array | None = None, scale: float | None = None) -> jax.Array:
+  """Softmax attention with grouped-query heads.
+
+  q [B,T,N,H], k/v [B,S,K,H] with N a multiple of K (GQA; K == N is plain MHA),
+  mask bool [B,T,S] or [T,S] (True = may attend) or None. Returns [B,T,N,H] in q's dtype.
+  A row whose mask is all False returns zeros (not NaN).
+  """
+  b, t, n, h = q_BTNH.shape
+  k = k_BSKH.shape[2]
+  if n % k:
+    raise ValueError(f'query heads {n} must be a multiple of kv heads {k}')
+  g = n // k
+  scale = h ** -0.5 if scale is None else scale
+  q_BTKGH = q_BTNH.reshape(b, t, k, g, h)
+  logits_BKGTS = jnp.einsum('BTKGH,BSKH->BKGTS', q_BTKGH, k_BSKH,
+                            preferred_element_type=jnp.float32) * scale
+  if mask_BTS is not None:
+    if mask_BTS.ndim == 2:
+      mask_BTS = mask_BTS[None]
+    m = mask_BTS[:, None, None, :, :]
+    logits_BKGTS = jnp.where(m, logits_BKGTS, NEG_INF)
+  probs = jax.nn.softmax(logits_BKGTS, axis=-1)
+  if mask_BTS is not None:
+    probs = jnp.where(m, probs, 0.0)  # fully masked rows -> zeros
+  out_BTKGH = jnp.einsum('BKGTS,BSKH->BTKGH', probs.astype(v_BSKH.dtype), v_BSKH)
+  return out_BTKGH.reshape(b, t, n, h)
+
+
+def rope_tables(positions_BT: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
+  """cos/sin [B,T,H/2] for integer positions (LLaMA's rotate-half convention)."""
+  inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+  ang = positions_BT.astype(jnp.float32)[..., None] * inv_freq
+  return jnp.cos(ang), jnp.sin(ang)
+
+
+def apply_rope(x_BTNH: jax.Array, cos_BTh: jax.Array, sin_BTh: jax.Array) -> jax.Array:
+  """Rotate-half RoPE (HF LLaMA layout: first half / second half of each head)."""
+  x = x_BTNH.astype(jnp.float32)
+  x1, x2 = jnp.split(x, 2, axis=-1)
+  c, s = cos_BTh[:, :, None, :], sin_BTh[:, :, None, :]
+  out = jnp.concatenate([x1 * c - x2 * s, x2 * c + x1 * s], axis=-1)
+  return out.astype(x_BTNH.dtype)
+
+
+class RMSNorm(nn.Module):
+  eps: float = 1e-5
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    w = self.param('weight', nn.initializers.ones, (x.shape[-1],), jnp.float32)
+    x32 = x.astype(jnp.float32)
+    y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
+    return (y * w).astype(self.dtype)
+
+
+class LayerNorm(nn.Module):
+  eps: float = 1e-6
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    d = x.shape[-1]
+    w = self.param('weight', nn.initializers.ones, (d,), jnp.float32)
+    b = self.param('bias', nn.initializers.zeros, (d,), jnp.float32)
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
+    return ((x32 - mu) * jax.lax.rsqrt(var + self.eps) * w + b).astype(self.dtype)
+
+
+def dense(features: int, name: str, use_bias: bool = True, dtype: Dtype = jnp.float32,
+          std: float = 0.02) -> nn.Dense:
+  """Linear layer with fp32 params (kernel [in, out]) computing in `dtype`."""
+  return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
+                  kernel_init=nn.initializers.normal(std), name=name)
+
+
+class SwiGLU(nn.Module):
+  """LLaMA MLP: down(silu(gate(x)) * up(x))."""
+  hidden: int
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x_BTD):
+    d = x_BTD.shape[-1]
+    gate = dense(self.hidden, 'gate_proj', False, self.dtype)(x_BTD)
+    up = dense(self.hidden, 'up_proj', False, self.dtype)(x_BTD)
+    return dense(d, 'down_proj', False, self.dtype)(nn.silu(gate) * up)
+
+
+class GeluMLP(nn.Module):
+  """fc1 -> GELU -> fc2 (ViT, BERT, projector). `approximate=False` is exact erf GELU."""
+  hidden: int
+  out: int | None = None
+  dtype: Dtype = jnp.float32
+  approximate: bool = False
+
+  @nn.compact
+  def __call__(self, x):
+    y = dense(self.hidden, 'fc1', True, self.dtype)(x)
+    y = nn.gelu(y, approximate=self.approximate)
+    return dense(self.out or x.shape[-1], 'fc2', True, self.dtype)(y)
+
+
+def causal_mask(t: int) -> jax.Array:
+  """bool [T,T], True on and below the diagonal."""
+  return jnp.tril(jnp.ones((t, t), bool))
+
+
+def maybe_remat(block: Callable, enabled: bool) -> Callable:
+  return nn.remat(block) if enabled else block
