@@ -39,6 +39,13 @@ class SimConfig:
   max_waypoints: int = 8
   success_radius: float = 1.0
   max_steps: int = 400           # primitive step cap (VLN-CE NaVid R2R)
+  # Navigation half (geodesic / expert / episodes); appended, see sim/episodes.py.
+  nav_margin: float = 0.05       # extra occupancy inflation beyond robot_radius, metres
+  waypoint_radius: float = 0.5   # expert: a reference waypoint counts as reached within this
+  expert_stop_radius: float = 0.5  # expert: STOP when geodesic to goal is below this
+  num_train_scenes: int = 61     # scene pools by seed (R2R: 61 train, 11 val-unseen scenes)
+  num_val_unseen_scenes: int = 11
+  num_objectnav_scenes: int = 20
 
   def __post_init__(self):
     if self.image_size <= 0:

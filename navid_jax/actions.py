@@ -1,0 +1,337 @@
+"""Language actions: the action set, its canonical sentences, a total parser, primitive
+queues, the expert-sequence merge, and batched scoring of every valid answer.
+
+Axis legend: A actions (valid ones, `num_actions(cfg)`), L answer tokens, V vocab,
+T primitive steps, M = cfg.max_primitives.
+
+An action is `Action(kind, count)`: `kind` is a primitive id shared with the simulator
+(STOP=0, FORWARD=1, LEFT=2, RIGHT=3) and `count` the number of primitives it runs
+(1..M; stop is one STOP primitive). JAX code carries actions as int32 indices into the
+fixed enumeration of `all_actions(cfg)`:
+
+    0            stop
+    1 .. M       move forward 1..M primitives   (25/50/75 cm by default)
+    M+1 .. 2M    turn left 1..M primitives      (15/30/45 degrees by default)
+    2M+1 .. 3M   turn right 1..M primitives
+    INVALID_INDEX = -1 for `INVALID` (an unparseable answer; never in the enumeration)
+
+`primitives_table(cfg)[i]` is the primitive queue of action i, padded with -1, and
+`counts_table(cfg)[i]` its length, so the agent turns an action id into primitives on
+device with a gather.
+"""
+from __future__ import annotations
+
+import math
+import re
+from typing import TYPE_CHECKING, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax.config import ActionConfig
+
+if TYPE_CHECKING:
+  from navid_jax.tokenizer import Tokenizer
+
+# Primitive ids, fixed by value and shared with the simulator.
+STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
+KIND_NAMES = {STOP: 'stop', FORWARD: 'forward', LEFT: 'left', RIGHT: 'right'}
+INVALID_KIND = -1
+INVALID_INDEX = -1
+PAD_PRIMITIVE = -1
+ANSWER_PREFIX = 'The next action is '
+# parse() reads at most this many leading characters; an answer is a dozen tokens.
+MAX_PARSE_CHARS = 4096
+
+
+class Action(NamedTuple):
+  """`kind`: STOP/FORWARD/LEFT/RIGHT (or INVALID_KIND); `count`: primitives it runs."""
+  kind: int
+  count: int
+
+
+INVALID = Action(INVALID_KIND, 0)
+STOP_ACTION = Action(STOP, 1)
+
+
+def num_actions(cfg: ActionConfig = ActionConfig()) -> int:
+  """Number of valid actions A = 1 + 3 * max_primitives (10 by default)."""
+  return 1 + 3 * cfg.max_primitives
+
+
+def all_actions(cfg: ActionConfig = ActionConfig()) -> tuple[Action, ...]:
+  """The fixed enumeration: stop, forward 1..M, left 1..M, right 1..M (INVALID excluded)."""
+  m = cfg.max_primitives
+  return (STOP_ACTION,) + tuple(Action(k, c) for k in (FORWARD, LEFT, RIGHT)
+                                for c in range(1, m + 1))
+
+
+def is_valid(a: Action, cfg: ActionConfig = ActionConfig()) -> bool:
+  """True for a member of `all_actions(cfg)`."""
+  if a.kind == STOP:
+    return a.count == 1
+  return a.kind in (FORWARD, LEFT, RIGHT) and 1 <= a.count <= cfg.max_primitives
+
+
+def action_index(a: Action, cfg: ActionConfig = ActionConfig()) -> int:
+  """Index of `a` in `all_actions(cfg)`; INVALID -> INVALID_INDEX. Other non-members raise."""
+  if a == INVALID:
+    return INVALID_INDEX
+  if not is_valid(a, cfg):
+    raise ValueError(f'{a} is not an action of {cfg}; expected stop count 1 or '
+                     f'forward/left/right count in 1..{cfg.max_primitives}')
+  if a.kind == STOP:
+    return 0
+  return 1 + (a.kind - FORWARD) * cfg.max_primitives + (a.count - 1)
+
+
+def action_from_index(i: int, cfg: ActionConfig = ActionConfig()) -> Action:
+  """Inverse of `action_index`: 0..A-1 -> action, INVALID_INDEX -> INVALID; else raises."""
+  i = int(i)
+  if i == INVALID_INDEX:
+    return INVALID
+  acts = all_actions(cfg)
+  if not 0 <= i < len(acts):
+    raise ValueError(f'action index {i} out of range; expected -1 or 0..{len(acts) - 1}')
+  return acts[i]
+
+
+def amount(a: Action, cfg: ActionConfig = ActionConfig()) -> int:
+  """Distance in cm (forward) or angle in degrees (turns); 0 for stop."""
+  if not is_valid(a, cfg):
+    raise ValueError(f'{a} has no amount: not a valid action of {cfg}')
+  if a.kind == STOP:
+    return 0
+  return a.count * (cfg.forward_cm if a.kind == FORWARD else cfg.turn_deg)
+
+
+def format_action(a: Action, cfg: ActionConfig = ActionConfig()) -> str:
+  """The one canonical answer sentence of a valid action, e.g.
+  'The next action is move forward 75 cm.', 'The next action is turn left 30 degrees.',
+  'The next action is stop.'. INVALID and non-members raise ValueError."""
+  if not is_valid(a, cfg):
+    raise ValueError(f'cannot format {a}: not a valid action of {cfg}')
+  if a.kind == STOP:
+    body = 'stop'
+  elif a.kind == FORWARD:
+    body = f'move forward {amount(a, cfg)} cm'
+  else:
+    body = f'turn {KIND_NAMES[a.kind]} {amount(a, cfg)} degrees'
+  return f'{ANSWER_PREFIX}{body}.'
+
+
+# ----------------------------------------------------------------------------- parsing
+
+_NUM = r'([-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+))'
+_LEN_UNIT = r'(centimet(?:er|re)s?|cm|millimet(?:er|re)s?|mm|met(?:er|re)s?|m)\b'
+_DEG_UNIT = r'(?:degrees?\b|deg\b|°)'
+_ACTION_RE = re.compile(
+    r'\b(?:(?P<stop>stop)\b'
+    rf'|forward\s*(?:by\s+)?{_NUM}\s*{_LEN_UNIT}?'
+    rf'|(?P<turn>left|right)\s*(?:by\s+)?{_NUM}\s*{_DEG_UNIT}?)',
+    re.IGNORECASE | re.ASCII)
+
+
+def _unit_scale(unit: str | None) -> float:
+  if unit is None:
+    return 1.0
+  u = unit.lower()
+  if u.startswith('c'):
+    return 1.0
+  if u == 'mm' or u.startswith('milli'):
+    return 0.1
+  return 100.0
+
+
+def _quantise(value: float, step: int, max_primitives: int) -> int | None:
+  """Round-half-up of value/step, clamped to 1..max_primitives; None for value <= 0."""
+  if not value > 0:            # zero, negative and NaN
+    return None
+  ratio = min(value / step, max_primitives + 1.0)  # inf/huge capped before rounding
+  return int(min(max(math.floor(ratio + 0.5), 1), max_primitives))
+
+
+def parse(text: str, cfg: ActionConfig = ActionConfig()) -> Action:
+  """Parse a model answer into a valid action or INVALID. Total: never raises.
+
+  Rules, in order:
+  * Bounded work: only the first MAX_PARSE_CHARS (4096) characters are read; a non-str
+    input is INVALID (bytes are decoded as UTF-8 with replacement first). An action
+    beyond the first 4096 characters is not seen.
+  * Matching is case-insensitive with ASCII digits and word boundaries. An action phrase
+    is one of: the word `stop`; `forward [by] NUMBER [UNIT]`; `left|right [by] NUMBER
+    [degrees|degree|deg|°]`. The leading 'The next action is', 'move' and 'turn' are
+    optional. A keyword without a number ('move forward.') is not a phrase and is skipped.
+  * Several phrases: the first (leftmost) one wins, whatever follows, even if it is
+    INVALID by the rules below. No negation handling: "don't stop" is stop.
+  * No phrase at all (empty, whitespace, noise, other languages): INVALID.
+  * Amounts are quantised to primitives: n = round-half-up(amount / step), at least 1,
+    at most max_primitives (step = forward_cm or turn_deg). So with turn_deg=15,
+    13 degrees -> 1, 22.5 -> 2, 100 -> 3; huge numbers (incl. ones that overflow a
+    float) -> max_primitives.
+  * Forward units: cm (default, also no unit), mm, m/meter(s)/metre(s). 'move forward
+    1 m' = 100 cm -> capped at 3 primitives; '0.5 m' -> 2.
+  * A zero or negative amount is INVALID (zero is a no-op, not a stop, and a sign is
+    not part of the language: 'turn left -30' is not read as right).
+  """
+  try:
+    if isinstance(text, (bytes, bytearray)):
+      text = bytes(text[:4 * MAX_PARSE_CHARS]).decode('utf-8', 'replace')
+    if not isinstance(text, str):
+      return INVALID
+    m = _ACTION_RE.search(text, 0, MAX_PARSE_CHARS)
+    if m is None:
+      return INVALID
+    if m.group('stop'):
+      return STOP_ACTION
+    if m.group('turn'):
+      kind, value, step = (LEFT if m.group('turn').lower() == 'left' else RIGHT,
+                           float(m.group(4)), cfg.turn_deg)
+    else:
+      kind, value, step = FORWARD, float(m.group(2)) * _unit_scale(m.group(3)), cfg.forward_cm
+    n = _quantise(value, step, cfg.max_primitives)
+    return INVALID if n is None else Action(kind, n)
+  except Exception:  # pylint: disable=broad-except  # total by contract; see tests
+    return INVALID
+
+
+def parse_index(text: str, cfg: ActionConfig = ActionConfig()) -> int:
+  """`action_index(parse(text, cfg), cfg)`: 0..A-1, or INVALID_INDEX."""
+  return action_index(parse(text, cfg), cfg)
+
+
+# ---------------------------------------------------------------------- primitives
+
+def to_primitives(a: Action, cfg: ActionConfig = ActionConfig()) -> list[int]:
+  """Primitive queue of an action: stop -> [STOP], forward 3 -> [1, 1, 1]; INVALID -> []
+  (the caller decides what an unparseable answer does). Other non-members raise."""
+  if a == INVALID:
+    return []
+  if not is_valid(a, cfg):
+    raise ValueError(f'cannot expand {a}: not a valid action of {cfg}')
+  return [a.kind] * a.count
+
+
+def merge(primitives: Sequence[int], cfg: ActionConfig = ActionConfig()) -> list[Action]:
+  """Expert primitives -> language actions, as the public NaVid data was made.
+
+  Runs of one kind are merged greedily into chunks of at most max_primitives (a run of
+  7 forwards with M=3 -> forward 3, forward 3, forward 1). STOP becomes the stop action
+  and ends the sequence: primitives after it are ignored. Ids outside 0..3 raise.
+  `merge(to_primitives(a)) == [a]` for every valid a.
+  """
+  out: list[Action] = []
+  for p in primitives:
+    p = int(p)
+    if p not in KIND_NAMES:
+      raise ValueError(f'primitive id {p} invalid; expected one of {sorted(KIND_NAMES)}')
+    if p == STOP:
+      out.append(STOP_ACTION)
+      break
+    if out and out[-1].kind == p and out[-1].count < cfg.max_primitives:
+      out[-1] = Action(p, out[-1].count + 1)
+    else:
+      out.append(Action(p, 1))
+  return out
+
+
+def primitives_table(cfg: ActionConfig = ActionConfig()) -> np.ndarray:
+  """int32[A, M]: row i is the primitive queue of action i, padded with PAD_PRIMITIVE."""
+  table = np.full((num_actions(cfg), cfg.max_primitives), PAD_PRIMITIVE, np.int32)
+  for i, a in enumerate(all_actions(cfg)):
+    table[i, :a.count] = a.kind
+  return table
+
+
+def counts_table(cfg: ActionConfig = ActionConfig()) -> np.ndarray:
+  """int32[A]: number of primitives of each action (stop: 1)."""
+  return np.array([a.count for a in all_actions(cfg)], np.int32)
+
+
+def merge_array(prims_T: np.ndarray, valid_T: np.ndarray,
+                cfg: ActionConfig = ActionConfig()) -> tuple[np.ndarray, np.ndarray]:
+  """Vectorised `merge` for the data pipeline, over the last axis (any leading batch axes).
+
+  prims_T int[..., T] expert primitive per step, valid_T bool[..., T] (False = padding).
+  Returns (action_T int32[..., T], query_T bool[..., T]): query_T[t] is True where a
+  language action starts at step t (the agent is queried with frame t as the current
+  frame) and action_T[t] is that action's index; elsewhere action_T is INVALID_INDEX.
+  Steps after the first valid STOP are not used; an invalid step breaks a run. Valid
+  steps with ids outside 0..3 raise. Agrees with `merge` on each row's used steps.
+  """
+  prims = np.asarray(prims_T, np.int64)
+  valid = np.broadcast_to(np.asarray(valid_T, bool), prims.shape)
+  bad = valid & ((prims < STOP) | (prims > RIGHT))
+  if bad.any():
+    raise ValueError(f'primitive ids {sorted(set(prims[bad].tolist()))[:8]} invalid; '
+                     f'expected 0..3 where valid')
+  t = np.arange(prims.shape[-1])
+  is_stop = valid & (prims == STOP)
+  stops_before = np.cumsum(is_stop, axis=-1) - is_stop       # stops strictly before t
+  used = valid & (stops_before == 0)
+  prev = np.concatenate([np.full(prims.shape[:-1] + (1,), -2), prims[..., :-1]], axis=-1)
+  prev_used = np.concatenate([np.zeros(prims.shape[:-1] + (1,), bool), used[..., :-1]], -1)
+  run_start = used & (~prev_used | (prev != prims) | (prims == STOP))
+  start_t = np.maximum.accumulate(np.where(run_start, t, 0), axis=-1)
+  query = used & ((t - start_t) % cfg.max_primitives == 0)
+  # Chunk length = min(M, steps left in the run): the run's last step is the first
+  # run end at or after t (reverse running minimum).
+  next_start = np.concatenate([run_start[..., 1:] | ~used[..., 1:],
+                               np.ones(prims.shape[:-1] + (1,), bool)], axis=-1)
+  run_end = used & next_start
+  big = prims.shape[-1]
+  end_t = np.flip(np.minimum.accumulate(np.flip(np.where(run_end, t, big), -1), axis=-1), -1)
+  count = np.minimum(end_t - t + 1, cfg.max_primitives)
+  m = cfg.max_primitives
+  index = np.where(prims == STOP, 0, 1 + (prims - FORWARD) * m + (count - 1))
+  action = np.where(query, index, INVALID_INDEX).astype(np.int32)
+  return action, query
+
+
+# ----------------------------------------------------------------- candidate scoring
+
+def answer_ids(tokenizer: 'Tokenizer', a: Action,
+               cfg: ActionConfig = ActionConfig()) -> list[int]:
+  """Token ids of the answer of `a`: format_action(a) then eos (no bos). The one encoding
+  of an answer, used for training targets and for candidate scoring alike."""
+  return tokenizer.encode(format_action(a, cfg), add_eos=True)
+
+
+def candidate_batch(tokenizer: 'Tokenizer', cfg: ActionConfig = ActionConfig(),
+                    length: int | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, tuple[Action, ...]]:
+  """Every valid answer, tokenized and padded, in `all_actions(cfg)` order.
+
+  Returns (ids int32[A, L], mask bool[A, L], actions): row i is `answer_ids` of
+  actions[i] padded with the tokenizer's pad id; mask is True on real tokens (incl. eos).
+  L = `length` if given (ValueError if an answer is longer), else the longest answer.
+  """
+  acts = all_actions(cfg)
+  rows = [answer_ids(tokenizer, a, cfg) for a in acts]
+  longest = max(len(r) for r in rows)
+  if length is None:
+    length = longest
+  elif longest > length:
+    raise ValueError(f'answer length {longest} exceeds length={length}; raise max_answer_len')
+  ids = np.full((len(acts), length), tokenizer.pad_id, np.int32)
+  mask = np.zeros((len(acts), length), bool)
+  for i, r in enumerate(rows):
+    ids[i, :len(r)] = r
+    mask[i, :len(r)] = True
+  return ids, mask, acts
+
+
+def score_candidates(logits_ALV: jax.Array, ids_AL: jax.Array, mask_AL: jax.Array) -> jax.Array:
+  """Sum of log-likelihoods of each candidate answer. Pure jnp; jit- and vmap-safe.
+
+  logits_ALV [..., A, L, V]: logits (or log-probs: log_softmax is idempotent) already
+  aligned with the targets, i.e. logits_ALV[a, l] is the distribution the model gives
+  for token ids_AL[a, l] (from the position before it). Leading batch axes broadcast
+  against ids_AL/mask_AL [A, L]. Returns float32 [..., A]; masked tokens contribute 0.
+  Pick with `jnp.argmax(scores, -1)`, an index into `all_actions`.
+  """
+  logp_ALV = jax.nn.log_softmax(logits_ALV.astype(jnp.float32), axis=-1)
+  ids = jnp.broadcast_to(ids_AL, logp_ALV.shape[:-1]).astype(jnp.int32)
+  tok_AL = jnp.take_along_axis(logp_ALV, ids[..., None], axis=-1)[..., 0]
+  return jnp.sum(jnp.where(mask_AL, tok_AL, 0.0), axis=-1)

@@ -1,0 +1,267 @@
+"""The one place where NaVid token sequences are built: one step, and packed trajectories.
+
+Axis legend: T tokens of a sequence, S key tokens (sequence or cache slots), F frames,
+Nh tokens per history frame, Nc tokens per current frame, D LLM width.
+
+A sequence is a `TokenMeta` of per-token int arrays [T]. Every token says where its
+embedding comes from (`src`: text id, history-frame token, current-frame token) and what
+it may attend to (`kind`, `frame`, `branch`, `cand`, `pos`). The attention mask is a pure
+function of the metadata of the query and key tokens (`attention_mask`), so the packed
+training forward, the one-step sequence and the incremental agent's KV cache (whose slots
+carry the same metadata) all see identical tokens, positions and masks.
+
+Layout of step t of an episode (frames 0..t; the history window holds C frames):
+
+  [<s> USER: <HIS>]  h_{t-C} ... h_{t-1}  [</HIS> <OBS> c_t </OBS> <NAV> prompt(instr) ASSISTANT:] answer
+   prefix (pos 0..P-1)  history frames      branch (positions continue after frame t-1)
+
+History frame k occupies positions P + k*Nh .. P + (k+1)*Nh - 1 (absolute in the episode,
+so cached keys never move); the branch of the query at frame t starts at P + t*Nh.
+Mask rules (always also pos_k <= pos_q and both tokens real):
+  - every token sees the prefix;
+  - a history token of frame k sees history frames j with k - C < j <= k;
+  - a branch token at frame t sees history frames j with t - C <= j < t, and the tokens of
+    its own branch; answer candidates (`cand` >= 0) see the shared branch tokens
+    (`cand` = -1) and their own candidate only.
+A packed trajectory is prefix + every history frame once + one branch per query step.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax.config import NaVidConfig
+
+# kind
+PAD, PREFIX, HIST, BRANCH = 0, 1, 2, 3
+# src
+SRC_TEXT, SRC_HIST, SRC_CUR = 0, 1, 2
+
+NAV_PROMPT = ("Imagine you are a robot programmed for navigation tasks. You have been given a video "
+              "of historical observations and an image of the current observation. Your assigned "
+              "task is: '{instruction}'. Analyze this series of images to decide your next move, "
+              "which could involve turning left or right by a specific degree or moving forward a "
+              "certain distance.")
+REASON_PROMPT = ("You have been given a video of a robot's navigation. Describe the route it "
+                 "followed as a navigation instruction.")
+QA_PROMPT = "You have been given a video of a robot's navigation. Answer the question: {instruction}"
+
+
+class TokenMeta(NamedTuple):
+  """Per-token metadata, each int32 [..., T]."""
+  ids: np.ndarray        # text token id (pad id / <FRAME> placeholder for frame tokens)
+  src: np.ndarray        # SRC_TEXT / SRC_HIST / SRC_CUR
+  src_frame: np.ndarray  # frame index into the frame-token arrays (0 for text)
+  src_tok: np.ndarray    # token index within that frame's tokens
+  kind: np.ndarray       # PAD / PREFIX / HIST / BRANCH
+  frame: np.ndarray      # HIST: its frame; BRANCH: the branch's current frame; else 0
+  branch: np.ndarray     # branch id within the sequence (BRANCH only), else -1
+  cand: np.ndarray       # answer-candidate id, -1 when shared / not a candidate
+  pos: np.ndarray        # RoPE position
+  target: np.ndarray     # next-token target id for the loss, -1 where no loss
+  loss_w: np.ndarray     # float32 weight: 1 / (answer length) on answer-predicting tokens
+
+
+@dataclasses.dataclass(frozen=True)
+class Template:
+  """Token ids of the fixed text pieces, for one config and tokenizer."""
+  prefix: tuple[int, ...]        # <s> USER: [<HIS>]
+  branch_open: tuple[int, ...]   # [</HIS> <OBS>]
+  branch_mid: tuple[int, ...]    # [</OBS>] [<NAV>]
+  assistant: tuple[int, ...]     # ' ASSISTANT:'
+  prompt_head: tuple[int, ...]   # NAV_PROMPT before the instruction
+  prompt_tail: tuple[int, ...]   # NAV_PROMPT after the instruction
+  frame_id: int
+  pad_id: int
+  eos_id: int
+  nh: int                        # tokens per history frame
+  nc: int                        # tokens per current frame
+  capacity: int                  # history window, frames
+
+  @classmethod
+  def build(cls, tok, cfg: NaVidConfig) -> 'Template':
+    his = cfg.use_his_obs_tokens
+    sp = tok.special_id
+    head, tail = NAV_PROMPT.split('{instruction}')
+    return cls(
+        prefix=tuple([tok.bos_id] + tok.encode('USER:') + ([sp('<HIS>')] if his else [])),
+        branch_open=tuple([sp('</HIS>'), sp('<OBS>')] if his else []),
+        branch_mid=tuple(([sp('</OBS>')] if his else []) + ([sp('<NAV>')] if cfg.use_nav_token else [])),
+        assistant=tuple(tok.encode(' ASSISTANT:')),
+        prompt_head=tuple(tok.encode(' ' + head)), prompt_tail=tuple(tok.encode(tail)),
+        frame_id=sp('<FRAME>'), pad_id=tok.pad_id, eos_id=tok.eos_id,
+        nh=cfg.tokens_per_history_frame, nc=cfg.tokens_per_current_frame,
+        capacity=cfg.history_capacity)
+
+  @property
+  def P(self) -> int:
+    return len(self.prefix)
+
+  def nav_prompt(self, instruction_ids: Sequence[int]) -> list[int]:
+    """Prompt ids with the (already encoded, truncated) instruction inside, + ' ASSISTANT:'."""
+    return list(self.prompt_head) + list(instruction_ids) + list(self.prompt_tail) + list(self.assistant)
+
+  def text_prompt(self, tok, text: str) -> list[int]:
+    """A non-navigation prompt (instruction reasoning, scene QA) + ' ASSISTANT:'."""
+    return tok.encode(' ' + text) + list(self.assistant)
+
+  def branch_len(self, prompt_len: int, answer_len: int) -> int:
+    return len(self.branch_open) + self.nc + len(self.branch_mid) + prompt_len + answer_len
+
+  def hist_pos(self, k: int) -> int:
+    """Position of the first token of history frame k."""
+    return self.P + k * self.nh
+
+
+class _Builder:
+  """Accumulates token records on the host."""
+
+  def __init__(self, pad_id: int):
+    self.pad_id = pad_id
+    self.rows: list[tuple] = []
+
+  def add(self, ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target=-1, w=0.0):
+    self.rows.append((ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target, w))
+
+  def finish(self, length: int | None) -> TokenMeta:
+    n = len(self.rows)
+    if length is None:
+      length = n
+    if n > length:
+      raise ValueError(f'sequence of {n} tokens does not fit the padded length {length}')
+    pad = (self.pad_id, SRC_TEXT, 0, 0, PAD, 0, -1, -1, 0, -1, 0.0)
+    rows = self.rows + [pad] * (length - n)
+    cols = list(zip(*rows)) if rows else [[] for _ in range(11)]
+    arrs = [np.asarray(c, np.int32) for c in cols[:10]] + [np.asarray(cols[10], np.float32)]
+    return TokenMeta(*arrs)
+
+
+def _prefix(b: _Builder, tp: Template) -> None:
+  for i, t in enumerate(tp.prefix):
+    b.add(t, SRC_TEXT, 0, 0, PREFIX, 0, -1, -1, i)
+
+
+def _hist_frame(b: _Builder, tp: Template, k: int) -> None:
+  p0 = tp.hist_pos(k)
+  for j in range(tp.nh):
+    b.add(tp.frame_id, SRC_HIST, k, j, HIST, k, -1, -1, p0 + j)
+
+
+def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int],
+            answer: Sequence[int] | None) -> None:
+  """Branch tokens for the query at frame t; `answer` (with its </s>) gets the loss."""
+  pos = tp.hist_pos(t)
+  def text(i):
+    nonlocal pos
+    b.add(i, SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos)
+    pos += 1
+  for i in tp.branch_open:
+    text(i)
+  for j in range(tp.nc):
+    b.add(tp.frame_id, SRC_CUR, t, j, BRANCH, t, branch, -1, pos)
+    pos += 1
+  for i in list(tp.branch_mid) + list(prompt):
+    text(i)
+  if answer:
+    w = 1.0 / len(answer)
+    # The token before each answer token predicts it.
+    last = b.rows[-1]
+    b.rows[-1] = last[:9] + (int(answer[0]), w)
+    for n, a in enumerate(answer):
+      tgt = int(answer[n + 1]) if n + 1 < len(answer) else -1
+      b.add(int(a), SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos, tgt, w if tgt >= 0 else 0.0)
+      pos += 1
+
+
+def window(tp: Template, t: int) -> range:
+  """History frames visible to the query at frame t."""
+  return range(max(0, t - tp.capacity), t)
+
+
+def build_step(tp: Template, t: int, prompt: Sequence[int], answer: Sequence[int] | None = None,
+               length: int | None = None) -> TokenMeta:
+  """Step t of an episode built from scratch: prefix, history frames 0..t-1, one branch.
+  The branch sees only the window (mask), but every earlier frame is laid out because a
+  history frame's keys depend on its own window, and so on back to frame 0 (a sliding
+  window, as the agent's ring buffer computes it). src_frame = absolute frame index."""
+  if t < 0:
+    raise ValueError(f'step t must be >= 0, got {t}')
+  b = _Builder(tp.pad_id)
+  _prefix(b, tp)
+  for k in range(t):  # all earlier frames: their keys depend on their own windows, recursively
+    _hist_frame(b, tp, k)
+  _branch(b, tp, t, 0, prompt, answer)
+  return b.finish(length)
+
+
+def pack_trajectory(tp: Template, branches: Sequence[tuple[int, Sequence[int], Sequence[int]]],
+                    length: int | None = None) -> TokenMeta:
+  """One packed sequence: prefix, every history frame the branches need (once), then one
+  branch per (t, prompt_ids, answer_ids) with answer ids ending in </s>.
+
+  History frames 0 .. max_t - 1 are laid out once, in order (see `build_step` for why
+  frames before the window are needed)."""
+  if not branches:
+    raise ValueError('pack_trajectory needs at least one branch')
+  ts = [t for t, _, _ in branches]
+  if min(ts) < 0:
+    raise ValueError(f'branch frames must be >= 0, got {ts}')
+  b = _Builder(tp.pad_id)
+  _prefix(b, tp)
+  for k in range(max(ts)):
+    _hist_frame(b, tp, k)
+  for q, (t, prompt, answer) in enumerate(branches):
+    _branch(b, tp, t, q, prompt, answer)
+  return b.finish(length)
+
+
+def packed_length(tp: Template, branches: Sequence[tuple[int, int, int]]) -> int:
+  """Token count of `pack_trajectory` for branches given as (t, prompt_len, answer_len)."""
+  n_hist = max(t for t, _, _ in branches)
+  return tp.P + n_hist * tp.nh + sum(tp.branch_len(p, a) for _, p, a in branches)
+
+
+def stack(metas: Sequence[TokenMeta]) -> TokenMeta:
+  """Batch sequences of equal padded length."""
+  lens = {m.ids.shape[-1] for m in metas}
+  if len(lens) != 1:
+    raise ValueError(f'sequences to stack must share one padded length, got {sorted(lens)}')
+  return TokenMeta(*[np.stack(x) for x in zip(*metas)])
+
+
+# ---- device side: mask and embedding assembly --------------------------------------------
+
+def attention_mask(q: TokenMeta, k: TokenMeta, capacity: int) -> jax.Array:
+  """bool [..., Tq, Sk]: may query token i attend to key token j (rules in module doc)."""
+  qi = lambda x: jnp.asarray(x)[..., :, None]
+  kj = lambda x: jnp.asarray(x)[..., None, :]
+  q_kind, k_kind = qi(q.kind), kj(k.kind)
+  q_frame, k_frame = qi(q.frame), kj(k.frame)
+  real = (q_kind != PAD) & (k_kind != PAD) & (kj(k.pos) <= qi(q.pos))
+  see_prefix = k_kind == PREFIX
+  hist_hist = (q_kind == HIST) & (k_kind == HIST) & (k_frame <= q_frame) & (k_frame > q_frame - capacity)
+  branch_hist = (q_kind == BRANCH) & (k_kind == HIST) & (k_frame < q_frame) & (k_frame >= q_frame - capacity)
+  k_cand = kj(k.cand)
+  same_branch = ((q_kind == BRANCH) & (k_kind == BRANCH) & (qi(q.branch) == kj(k.branch))
+                 & ((k_cand == -1) | (k_cand == qi(q.cand))))
+  return real & (see_prefix | hist_hist | branch_hist | same_branch)
+
+
+def assemble(meta: TokenMeta, text_TD: jax.Array, hist_FND: jax.Array | None,
+             cur_FND: jax.Array | None) -> jax.Array:
+  """Embeddings [T, D]: text embeddings where src is text, else the frame tokens
+  hist_FND[src_frame, src_tok] / cur_FND[src_frame, src_tok]. Unbatched (vmap for B)."""
+  out = text_TD
+  src = jnp.asarray(meta.src)[:, None]
+  f, j = jnp.asarray(meta.src_frame), jnp.asarray(meta.src_tok)
+  if hist_FND is not None:
+    h = hist_FND[jnp.clip(f, 0, hist_FND.shape[0] - 1), jnp.clip(j, 0, hist_FND.shape[1] - 1)]
+    out = jnp.where(src == SRC_HIST, h.astype(out.dtype), out)
+  if cur_FND is not None:
+    c = cur_FND[jnp.clip(f, 0, cur_FND.shape[0] - 1), jnp.clip(j, 0, cur_FND.shape[1] - 1)]
+    out = jnp.where(src == SRC_CUR, c.astype(out.dtype), out)
+  return out
