@@ -123,13 +123,13 @@ def format_action(a: Action, cfg: ActionConfig = ActionConfig()) -> str:
 
 # ----------------------------------------------------------------------------- parsing
 
-_NUM = r'([-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+))'
-_LEN_UNIT = r'(centimet(?:er|re)s?|cm|millimet(?:er|re)s?|mm|met(?:er|re)s?|m)\b'
-_DEG_UNIT = r'(?:degrees?\b|deg\b|°)'
+_NUM = r'[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[-+]?[0-9]+)?'
+_LEN_UNIT = r'centimet(?:er|re)s?|cm|millimet(?:er|re)s?|mm|met(?:er|re)s?|m'
+_DEG_UNIT = r'degrees?|deg|°'
 _ACTION_RE = re.compile(
     r'\b(?:(?P<stop>stop)\b'
-    rf'|forward\s*(?:by\s+)?{_NUM}\s*{_LEN_UNIT}?'
-    rf'|(?P<turn>left|right)\s*(?:by\s+)?{_NUM}\s*{_DEG_UNIT}?)',
+    rf'|forward\s*(?:by\s+)?(?P<dist>{_NUM})\s*(?:(?P<unit>{_LEN_UNIT})\b)?'
+    rf'|(?P<turn>left|right)\s*(?:by\s+)?(?P<angle>{_NUM})\s*(?:(?:{_DEG_UNIT})\b)?)',
     re.IGNORECASE | re.ASCII)
 
 
@@ -170,30 +170,38 @@ def parse(text: str, cfg: ActionConfig = ActionConfig()) -> Action:
     at most max_primitives (step = forward_cm or turn_deg). So with turn_deg=15,
     13 degrees -> 1, 22.5 -> 2, 100 -> 3; huge numbers (incl. ones that overflow a
     float) -> max_primitives.
+  * NUMBER: ASCII decimal with optional sign, fraction and exponent ('25', '0.5',
+    '1e3'); '25,000' reads as 25.
   * Forward units: cm (default, also no unit), mm, m/meter(s)/metre(s). 'move forward
     1 m' = 100 cm -> capped at 3 primitives; '0.5 m' -> 2.
   * A zero or negative amount is INVALID (zero is a no-op, not a stop, and a sign is
     not part of the language: 'turn left -30' is not read as right).
   """
   try:
-    if isinstance(text, (bytes, bytearray)):
-      text = bytes(text[:4 * MAX_PARSE_CHARS]).decode('utf-8', 'replace')
-    if not isinstance(text, str):
-      return INVALID
-    m = _ACTION_RE.search(text, 0, MAX_PARSE_CHARS)
-    if m is None:
-      return INVALID
-    if m.group('stop'):
-      return STOP_ACTION
-    if m.group('turn'):
-      kind, value, step = (LEFT if m.group('turn').lower() == 'left' else RIGHT,
-                           float(m.group(4)), cfg.turn_deg)
-    else:
-      kind, value, step = FORWARD, float(m.group(2)) * _unit_scale(m.group(3)), cfg.forward_cm
-    n = _quantise(value, step, cfg.max_primitives)
-    return INVALID if n is None else Action(kind, n)
-  except Exception:  # pylint: disable=broad-except  # total by contract; see tests
+    return _parse(text, cfg)
+  except Exception:  # pylint: disable=broad-except
+    # A safety net only: tests fuzz `_parse` directly and require it never to raise.
     return INVALID
+
+
+def _parse(text: str, cfg: ActionConfig) -> Action:
+  if isinstance(text, (bytes, bytearray)):
+    text = bytes(text[:4 * MAX_PARSE_CHARS]).decode('utf-8', 'replace')
+  if not isinstance(text, str):
+    return INVALID
+  m = _ACTION_RE.search(text, 0, MAX_PARSE_CHARS)
+  if m is None:
+    return INVALID
+  if m.group('stop'):
+    return STOP_ACTION
+  if m.group('turn'):
+    kind = LEFT if m.group('turn').lower() == 'left' else RIGHT
+    value, step = float(m.group('angle')), cfg.turn_deg
+  else:
+    kind = FORWARD
+    value, step = float(m.group('dist')) * _unit_scale(m.group('unit')), cfg.forward_cm
+  n = _quantise(value, step, cfg.max_primitives)
+  return INVALID if n is None else Action(kind, n)
 
 
 def parse_index(text: str, cfg: ActionConfig = ActionConfig()) -> int:
@@ -272,7 +280,7 @@ def merge_array(prims_T: np.ndarray, valid_T: np.ndarray,
   used = valid & (stops_before == 0)
   prev = np.concatenate([np.full(prims.shape[:-1] + (1,), -2), prims[..., :-1]], axis=-1)
   prev_used = np.concatenate([np.zeros(prims.shape[:-1] + (1,), bool), used[..., :-1]], -1)
-  run_start = used & (~prev_used | (prev != prims) | (prims == STOP))
+  run_start = used & (~prev_used | (prev != prims))   # a used STOP is always last
   start_t = np.maximum.accumulate(np.where(run_start, t, 0), axis=-1)
   query = used & ((t - start_t) % cfg.max_primitives == 0)
   # Chunk length = min(M, steps left in the run): the run's last step is the first

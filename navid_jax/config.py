@@ -90,6 +90,8 @@ class ActionConfig:
   max_primitives: int = 3
 
   def __post_init__(self):
+    if self.forward_cm <= 0:
+      raise ValueError(f'forward_cm must be positive, got {self.forward_cm}')
     if self.turn_deg <= 0 or 360 % self.turn_deg:
       raise ValueError(f'turn_deg must be a positive divisor of 360, got {self.turn_deg}')
     if self.max_primitives < 1:

@@ -161,10 +161,11 @@ class LLaMA(nn.Module):
 # ---- the public functions -------------------------------------------------------------
 
 def init_params(cfg: LLMConfig, key: jax.Array) -> Params:
-  """Random fp32 parameters (the tree in the module docstring)."""
+  """Random fp32 parameters (the tree in the module docstring), initialised under jit."""
   ids = jnp.zeros((1, 1), jnp.int32)
   mask = jnp.ones((1, 1, 1), bool)
-  return LLaMA(cfg).init(key, ids, ids, mask, method=LLaMA.init_all)['params']
+  init = lambda k: LLaMA(cfg).init(k, ids, ids, mask, method=LLaMA.init_all)['params']
+  return jax.jit(init)(key)
 
 
 def param_count(tree: Any) -> int:

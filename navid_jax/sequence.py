@@ -265,3 +265,23 @@ def assemble(meta: TokenMeta, text_TD: jax.Array, hist_FND: jax.Array | None,
     c = cur_FND[jnp.clip(f, 0, cur_FND.shape[0] - 1), jnp.clip(j, 0, cur_FND.shape[1] - 1)]
     out = jnp.where(src == SRC_CUR, c.astype(out.dtype), out)
   return out
+
+
+def prefix_meta(tp: Template) -> TokenMeta:
+  """The prefix alone (positions 0..P-1): what the agent caches at reset."""
+  b = _Builder(tp.pad_id)
+  _prefix(b, tp)
+  return b.finish(None)
+
+
+def query_suffix(tp: Template, prompt: Sequence[int], length: int) -> TokenMeta:
+  """The branch of a query at frame 0 without its answer, padded to `length`; the branch
+  at frame t is this with frame = t and pos + t * Nh on its real tokens (`shift_suffix`)."""
+  b = _Builder(tp.pad_id)
+  _branch(b, tp, 0, 0, prompt, None)
+  return b.finish(length)
+
+
+def suffix_capacity(tp: Template, max_instruction_len: int) -> int:
+  """Padded length of any query suffix (prompt with the longest instruction)."""
+  return tp.branch_len(len(tp.nav_prompt([0] * max_instruction_len)), 0)

@@ -122,7 +122,7 @@ class VisionTransformer(nn.Module):
     return y_BTD if final_norm else x_BTD
 
 
-def normalize(images_BHW3: jax.Array) -> jax.Array:
+def normalize_images(images_BHW3: jax.Array) -> jax.Array:
   """Raw images, uint8 in [0,255] or float in [0,1] -> CLIP-normalised fp32 pixels."""
   x = jnp.asarray(images_BHW3)
   x = x.astype(jnp.float32) / 255.0 if x.dtype == jnp.uint8 else x.astype(jnp.float32)
@@ -137,7 +137,7 @@ def check_images(images_BHW3: Any, cfg: VisionConfig) -> None:
   s = cfg.image_size
   if len(shape) != 4 or shape[1:] != (s, s, 3):
     raise ValueError(f'images must have shape [B, {s}, {s}, 3] (B, H, W, RGB), got {shape}')
-  dt = jnp.dtype(getattr(images_BHW3, 'dtype', np.asarray(images_BHW3).dtype)).name
+  dt = jnp.dtype(images_BHW3.dtype if hasattr(images_BHW3, 'dtype') else np.asarray(images_BHW3).dtype).name
   if dt not in _IMAGE_DTYPES:
     raise ValueError(f'images must be uint8 in [0,255] or float in [0,1] '
                      f'(one of {_IMAGE_DTYPES}), got dtype {dt}')
@@ -156,11 +156,11 @@ def tokens(params: Params, cfg: VisionConfig, pixels_BHW3: jax.Array, dtype: Dty
 
 
 def encode(params: Params, cfg: VisionConfig, images_BHW3: jax.Array, dtype: Dtype = jnp.float32,
-           *, final_norm: bool = True, normalise: bool = True) -> jax.Array:
+           *, final_norm: bool = True, normalize: bool = True) -> jax.Array:
   """Raw frames -> patch features [B,P,D] in `dtype`, P = grid^2 in row-major order.
 
-  images: uint8 [B,S,S,3] in [0,255] or float [B,S,S,3] in [0,1]; with `normalise`
-  (default) both are CLIP-normalised here; `normalise=False` takes pixels that already are.
+  images: uint8 [B,S,S,3] in [0,255] or float [B,S,S,3] in [0,1]; with `normalize`
+  (default) both are CLIP-normalised here; `normalize=False` takes pixels that already are.
   Features are those after the `cfg.depth` blocks (NaVid: 39, i.e. EVA ViT-g without its
   40th block) and, with `final_norm` (default), after `post_layernorm` (BLIP-2's
   ln_vision); the class token is dropped. Note LLaMA-VID/NaVid pool the un-normed
@@ -168,7 +168,7 @@ def encode(params: Params, cfg: VisionConfig, images_BHW3: jax.Array, dtype: Dty
   `post_layernorm(params, cfg, x)` give that split.
   """
   check_images(images_BHW3, cfg)
-  pixels = normalize(images_BHW3) if normalise else jnp.asarray(images_BHW3, jnp.float32)
+  pixels = normalize_images(images_BHW3) if normalize else jnp.asarray(images_BHW3, jnp.float32)
   return tokens(params, cfg, pixels, dtype, final_norm)[:, 1:]
 
 

@@ -1,0 +1,321 @@
+"""The incremental NaVid policy: ring-buffer history with a KV cache, batched `act()`.
+
+Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D width,
+V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
+history / current frame, C history capacity (frames), M primitives per action.
+
+Cache slots (fixed layout, S = P + C*Nh + Ls + A*La):
+  [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
+  [P, P + C*Nh)          ring: history frame k at P + (k mod C)*Nh
+  [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
+  [.., + A*La)           answer tokens (greedy) or the A answer candidates
+Every slot carries the `sequence.TokenMeta` fields that matter for the mask (kind, frame,
+branch, cand, pos), and masks come from `sequence.attention_mask`, so what the agent
+attends to is what the packed training sequence showed, also after the ring wraps.
+
+Per call of `act` with frame x_t: the frame passes the ViT once; if the episode's queue of
+primitives is empty, the suffix is computed over the cached prefix + history, the answer
+is chosen (candidate scoring, or greedy decoding + the regex parser), and the queue is
+filled; then the frame's history tokens are appended to the ring (their keys/values
+computed over the cache), and one primitive is popped. Vision cost per step: one frame.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax import actions, llm, model, sequence
+from navid_jax.config import NaVidConfig
+from navid_jax.sequence import BRANCH, HIST, PAD, SRC_CUR, TokenMeta
+
+Params = dict[str, Any]
+
+
+class Slots(NamedTuple):
+  """Mask metadata of each cache slot, int32 [B,S]."""
+  kind: jax.Array
+  frame: jax.Array
+  branch: jax.Array
+  cand: jax.Array
+  pos: jax.Array
+
+
+class AgentState(NamedTuple):
+  cache: llm.KVCache        # k, v [L,B,S,K,H]
+  slots: Slots              # [B,S]
+  t: jax.Array              # i32[B] index of the next frame (= frames in the history)
+  queue: jax.Array          # i32[B,M] pending primitives (front first), -1 padded
+  qlen: jax.Array           # i32[B]
+  steps: jax.Array          # i32[B] primitives executed
+  done: jax.Array           # bool[B]
+  instr_ids: jax.Array      # i32[B,Lq] Q-Former text input
+  instr_mask: jax.Array     # bool[B,Lq]
+  sfx: TokenMeta            # the episode's query suffix at frame 0, [B,Ls]
+  sfx_last: jax.Array       # i32[B] index of the suffix's last real token
+
+
+class Info(NamedTuple):
+  queried: jax.Array        # bool[B] the model was asked at this step
+  action: jax.Array         # i32[B] chosen action index (-1 where not queried / invalid)
+  logits: jax.Array         # f32[B,V] next-token logits after the suffix (first answer token)
+  answer: jax.Array         # i32[B,La] greedy answer tokens (pad where candidate mode)
+  invalid: jax.Array        # bool[B] greedy answer did not parse (executed as stop)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+  decode: str = 'candidates'   # 'candidates' (100% valid by construction) or 'greedy'
+  temperature: float = 0.0     # 0 = argmax; > 0 samples (tokens or candidates)
+  max_steps: int = 400         # primitive step cap; a forced stop ends the episode there
+
+  def __post_init__(self):
+    if self.decode not in ('candidates', 'greedy'):
+      raise ValueError(f"decode must be 'candidates' or 'greedy', got {self.decode!r}")
+    if self.temperature < 0:
+      raise ValueError(f'temperature must be >= 0, got {self.temperature}')
+
+
+class Agent:
+  """Constants of a policy (config, template, candidate table); `reset` and `act` are pure
+  functions of (params, state, inputs). `act_fn` is the unjitted form for `lax.scan`."""
+
+  def __init__(self, cfg: NaVidConfig, tokenizer, agent_cfg: AgentConfig = AgentConfig()):
+    self.cfg, self.acfg, self.tok = cfg, agent_cfg, tokenizer
+    self.tp = sequence.Template.build(tokenizer, cfg)
+    tp = self.tp
+    self.P, self.C, self.nh, self.nc = tp.P, tp.capacity, tp.nh, tp.nc
+    self.Ls = sequence.suffix_capacity(tp, cfg.max_instruction_len)
+    ids, mask, _ = actions.candidate_batch(tokenizer, cfg.actions, cfg.max_answer_len)
+    self.cand_ids, self.cand_mask = jnp.asarray(ids), jnp.asarray(mask)
+    self.A, self.La = ids.shape
+    self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
+    self.counts = jnp.asarray(actions.counts_table(cfg.actions))
+    self.ring0 = self.P
+    self.sfx0 = self.P + self.C * self.nh
+    self.ans0 = self.sfx0 + self.Ls
+    self.S = self.ans0 + self.A * self.La
+    last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
+    if last_pos >= cfg.llm.max_len:
+      raise ValueError(f'max_steps={agent_cfg.max_steps} needs positions up to {last_pos}, beyond '
+                       f'llm.max_len={cfg.llm.max_len}; lower max_steps or raise max_len')
+    if tokenizer.vocab_size > cfg.llm.vocab_size:
+      raise ValueError(f'tokenizer has {tokenizer.vocab_size} ids, more than llm.vocab_size '
+                       f'{cfg.llm.vocab_size}')
+    self.act = jax.jit(self.act_fn)
+    self._prefill = jax.jit(self._prefill_fn)
+
+  # ---- reset --------------------------------------------------------------------------
+
+  def reset(self, params: Params, instructions: Sequence[Sequence[int]]) -> AgentState:
+    """New episodes, one per instruction (token ids from `Tokenizer.encode_instruction`)."""
+    if len(instructions) == 0:
+      raise ValueError('reset needs at least one instruction')
+    lq = self.cfg.max_instruction_len
+    ids = np.full((len(instructions), lq), self.tp.pad_id, np.int32)
+    msk = np.zeros((len(instructions), lq), bool)
+    sfx = []
+    for b, ins in enumerate(instructions):
+      ins = list(ins)
+      if not ins:
+        raise ValueError(f'instruction {b} is empty; expected at least one token')
+      if len(ins) > lq:
+        raise ValueError(f'instruction {b} has {len(ins)} tokens, more than max_instruction_len '
+                         f'{lq}; encode it with Tokenizer.encode_instruction(text, {lq})')
+      ids[b, :len(ins)], msk[b, :len(ins)] = ins, True
+      sfx.append(sequence.query_suffix(self.tp, self.tp.nav_prompt(ins), self.Ls))
+    sfx = sequence.stack(sfx)
+    last = (sfx.kind != PAD).sum(-1).astype(np.int32) - 1
+    return self._prefill(params, jnp.asarray(ids), jnp.asarray(msk),
+                         jax.tree_util.tree_map(jnp.asarray, sfx), jnp.asarray(last))
+
+  def _prefill_fn(self, params, ids, msk, sfx, last) -> AgentState:
+    b = ids.shape[0]
+    cfg = self.cfg
+    cache = llm.init_cache(cfg.llm, b, self.S, cfg.compute_dtype)
+    z = jnp.zeros((b, self.S), jnp.int32)
+    slots = Slots(z, z, z - 1, z - 1, z)
+    pm = sequence.prefix_meta(self.tp)
+    meta = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a), (b,) + a.shape), pm)
+    emb = llm.embed(params['llm'], meta.ids, cfg.compute_dtype)
+    slot_idx = jnp.broadcast_to(jnp.arange(self.P), (b, self.P))
+    cache, slots = self._run(params, cache, slots, meta, emb, slot_idx)[1:]
+    m = cfg.actions.max_primitives
+    zb = jnp.zeros((b,), jnp.int32)
+    return AgentState(cache, slots, zb, jnp.full((b, m), -1, jnp.int32), zb, zb,
+                      jnp.zeros((b,), bool), ids, msk, sfx, last)
+
+  # ---- one LLM pass over new tokens, written into the cache ---------------------------
+
+  def _run(self, params, cache, slots, meta: TokenMeta, emb, slot_idx, write=None):
+    """Write the new tokens' metadata and keys/values at slot_idx [B,T] (where `write`),
+    attend over the whole cache; returns (hidden [B,T,D], cache, slots)."""
+    if write is None:
+      write = meta.kind != PAD
+    idx = jnp.where(write, slot_idx, -1)
+    bidx = jnp.arange(idx.shape[0])[:, None]
+    safe = jnp.where(write, slot_idx, self.S)  # out of range -> dropped
+    upd = lambda old, new: old.at[bidx, safe].set(new, mode='drop')
+    slots = Slots(upd(slots.kind, meta.kind), upd(slots.frame, meta.frame),
+                  upd(slots.branch, meta.branch), upd(slots.cand, meta.cand), upd(slots.pos, meta.pos))
+    mask = sequence.attention_mask(meta, TokenMeta(*([None] * 4), slots.kind, slots.frame, slots.branch,
+                                                   slots.cand, slots.pos, None, None), self.C)
+    _, hidden, cache = llm.forward(params['llm'], self.cfg.llm, emb, meta.pos, mask, cache, idx,
+                                   dtype=self.cfg.compute_dtype, return_logits=False)
+    return hidden, cache, slots
+
+  # ---- act ----------------------------------------------------------------------------
+
+  def act_fn(self, params: Params, state: AgentState, frame_BHW3: jax.Array, key: jax.Array,
+             forced_action: jax.Array | None = None):
+    """(state, frame uint8 [B,H,W,3], key) -> (state, primitive i32[B], Info).
+
+    forced_action i32[B] (optional): where >= 0 at a query, that action index is executed
+    instead of the model's (DAgger's expert mixing, tests); Info.action still reports the
+    model's own choice."""
+    cfg = self.cfg
+    b = state.t.shape[0]
+    s = cfg.vision.image_size
+    if tuple(frame_BHW3.shape) != (b, s, s, 3):
+      raise ValueError(f'frame must be [B,H,W,3]=[{b},{s},{s},3] (batch of the state, '
+                       f'vision.image_size), got shape {tuple(frame_BHW3.shape)}')
+    if frame_BHW3.dtype != jnp.uint8:
+      raise ValueError(f'frame must be uint8 RGB, got dtype {frame_BHW3.dtype}')
+    hist_BND, cur_BND = model.encode_frames(params, cfg, frame_BHW3, state.instr_ids, state.instr_mask)
+    live = ~state.done
+    need = live & (state.qlen == 0)
+    kq, _ = jax.random.split(key)
+    v = cfg.llm.vocab_size
+    no_query = (state.cache, state.slots, jnp.full((b,), -1, jnp.int32), jnp.zeros((b, v), jnp.float32),
+                jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool))
+    cache, slots, action, logits, answer, invalid = jax.lax.cond(
+        jnp.any(need), lambda: self._query(params, state, cur_BND, need, kq), lambda: no_query)
+    action = jnp.where(need, action, -1)
+    # Fill the queue where queried (an invalid greedy answer executes as stop).
+    act_ok = jnp.where(action >= 0, action, 0)
+    if forced_action is not None:
+      if tuple(forced_action.shape) != (b,):
+        raise ValueError(f'forced_action must be [B]=[{b}], got shape {tuple(forced_action.shape)}')
+      act_ok = jnp.where(forced_action >= 0, jnp.minimum(forced_action, self.A - 1), act_ok)
+    queue = jnp.where(need[:, None], self.prims[act_ok], state.queue)
+    qlen = jnp.where(need, self.counts[act_ok], state.qlen)
+    # Append this frame's history tokens to the ring (live episodes only).
+    t = state.t
+    j = jnp.arange(self.nh)
+    pos = self.P + t[:, None] * self.nh + j
+    hm = TokenMeta(None, None, None, None, jnp.where(live[:, None], HIST, PAD) * jnp.ones_like(pos),
+                   jnp.broadcast_to(t[:, None], pos.shape), -jnp.ones_like(pos), -jnp.ones_like(pos),
+                   pos, None, None)
+    ring = self.ring0 + (t % self.C)[:, None] * self.nh + j
+    _, cache, slots = self._run(params, cache, slots, hm, hist_BND, ring)
+    # Pop one primitive; the step cap forces a stop.
+    prim = jnp.where(qlen > 0, queue[:, 0], 0)
+    capped = state.steps + 1 >= self.acfg.max_steps
+    prim = jnp.where(live, jnp.where(capped, 0, prim), 0)
+    queue = jnp.where((live & (qlen > 0))[:, None],
+                      jnp.concatenate([queue[:, 1:], jnp.full((b, 1), -1, jnp.int32)], 1), queue)
+    qlen = jnp.where(live, jnp.maximum(qlen - 1, 0), qlen)
+    done = state.done | (live & (prim == 0))
+    new = state._replace(cache=cache, slots=slots, t=t + live, queue=queue, qlen=qlen,
+                         steps=state.steps + live, done=done)
+    return new, prim, Info(need, action, logits, answer, invalid)
+
+  def _query(self, params, state: AgentState, cur_BND, need, key):
+    """Suffix over the cache, then choose an action. Rows not in `need` write nothing."""
+    cfg, b = self.cfg, state.t.shape[0]
+    t = state.t
+    sfx = state.sfx
+    real = (sfx.kind != PAD) & need[:, None]
+    shift = lambda a: jnp.where(real, a, 0)
+    meta = TokenMeta(sfx.ids, sfx.src, sfx.src_frame, sfx.src_tok,
+                     jnp.where(real, sfx.kind, PAD), shift(jnp.broadcast_to(t[:, None], sfx.kind.shape)),
+                     shift(jnp.broadcast_to(t[:, None], sfx.kind.shape)), jnp.full(sfx.kind.shape, -1, jnp.int32),
+                     shift(sfx.pos + t[:, None] * self.nh), sfx.target, sfx.loss_w)
+    text = llm.embed(params['llm'], sfx.ids, cfg.compute_dtype)
+    cur = jnp.take_along_axis(cur_BND, jnp.clip(sfx.src_tok, 0, self.nc - 1)[..., None], axis=1)
+    emb = jnp.where((sfx.src == SRC_CUR)[..., None], cur, text)
+    # Clear the previous query's suffix and answer slots, then write the new suffix.
+    region = jnp.arange(self.S) >= self.sfx0
+    slots = state.slots._replace(kind=jnp.where(region & need[:, None], PAD, state.slots.kind))
+    sidx = jnp.broadcast_to(self.sfx0 + jnp.arange(self.Ls), (b, self.Ls))
+    hidden, cache, slots = self._run(params, state.cache, slots, meta, emb, sidx)
+    h_last = jnp.take_along_axis(hidden, state.sfx_last[:, None, None], axis=1)
+    logits = llm.logits_from_hidden(params['llm'], cfg.llm, h_last)[:, 0]
+    pos_last = jnp.take_along_axis(meta.pos, state.sfx_last[:, None], axis=1)[:, 0]
+    if self.acfg.decode == 'candidates':
+      action, cache, slots = self._candidates(params, cache, slots, logits, t, pos_last, need, key)
+      answer = jnp.full((b, self.La), self.tp.pad_id, jnp.int32)
+      invalid = jnp.zeros((b,), bool)
+    else:
+      answer, cache, slots = self._greedy(params, cache, slots, logits, t, pos_last, need, key)
+      action = jax.pure_callback(self._parse_host, jax.ShapeDtypeStruct((b,), jnp.int32), answer)
+      invalid = need & (action < 0)
+      action = jnp.where(invalid, 0, action)
+    return cache, slots, action, logits, answer, invalid
+
+  def _candidates(self, params, cache, slots, logits_last, t, pos_last, need, key):
+    """Score all A valid answers in one pass over the shared cached prefix + suffix."""
+    b, a, la = t.shape[0], self.A, self.La
+    ids = jnp.broadcast_to(self.cand_ids.reshape(1, a * la), (b, a * la))
+    real = jnp.broadcast_to(self.cand_mask.reshape(1, a * la), (b, a * la)) & need[:, None]
+    k = jnp.tile(jnp.arange(la), a)
+    cand = jnp.repeat(jnp.arange(a), la)
+    fill = lambda x: jnp.broadcast_to(x, (b, a * la))
+    meta = TokenMeta(ids, None, None, None, jnp.where(real, BRANCH, PAD), fill(t[:, None]), fill(t[:, None]),
+                     fill(cand[None]), pos_last[:, None] + 1 + k[None], None, None)
+    emb = llm.embed(params['llm'], ids, self.cfg.compute_dtype)
+    sidx = fill(self.ans0 + jnp.arange(a * la)[None])
+    hidden, cache, slots = self._run(params, cache, slots, meta, emb, sidx)
+    lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden).reshape(b, a, la, -1)
+    aligned = jnp.concatenate([jnp.broadcast_to(logits_last[:, None, None], (b, a, 1, lg.shape[-1])),
+                               lg[:, :, :-1]], axis=2)
+    scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask)
+    if self.acfg.temperature > 0:
+      action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)
+    else:
+      action = jnp.argmax(scores, -1)
+    return action.astype(jnp.int32), cache, slots
+
+  def _greedy(self, params, cache, slots, logits_last, t, pos_last, need, key):
+    """Free decoding of La tokens with the KV cache (greedy, or sampled with temperature)."""
+    b = t.shape[0]
+    eos = self.tp.eos_id
+
+    def pick(lg, k):
+      lg = jnp.where(jnp.arange(lg.shape[-1]) < self.tok.vocab_size, lg, -jnp.inf)  # real ids only
+      if self.acfg.temperature > 0:
+        return jax.random.categorical(k, lg / self.acfg.temperature, axis=-1).astype(jnp.int32)
+      return jnp.argmax(lg, -1).astype(jnp.int32)
+
+    def body(carry, i):
+      cache, slots, lg, ended = carry
+      tok = jnp.where(ended, self.tp.pad_id, pick(lg, jax.random.fold_in(key, i)))
+      real = need & ~ended
+      meta = TokenMeta(tok[:, None], None, None, None, jnp.where(real, BRANCH, PAD)[:, None],
+                       t[:, None], t[:, None], -jnp.ones((b, 1), jnp.int32), (pos_last + 1 + i)[:, None],
+                       None, None)
+      emb = llm.embed(params['llm'], tok[:, None], self.cfg.compute_dtype)
+      hidden, cache, slots = self._run(params, cache, slots, meta, emb,
+                                       jnp.full((b, 1), self.ans0 + i, jnp.int32))
+      lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden)[:, 0]
+      return (cache, slots, lg, ended | (tok == eos)), tok
+
+    (cache, slots, _, _), toks = jax.lax.scan(body, (cache, slots, logits_last, ~need),
+                                              jnp.arange(self.La))
+    return toks.T, cache, slots
+
+  def _parse_host(self, answer_BL) -> np.ndarray:
+    out = []
+    for row in np.asarray(answer_BL):
+      row = list(row)
+      if self.tp.eos_id in row:
+        row = row[:row.index(self.tp.eos_id)]
+      if any(i < 0 or i >= self.tok.vocab_size for i in row):
+        out.append(-1)
+        continue
+      a = actions.parse(self.tok.decode([int(i) for i in row]), self.cfg.actions)
+      out.append(actions.action_index(a, self.cfg.actions) if actions.is_valid(a, self.cfg.actions) else -1)
+    return np.asarray(out, np.int32)

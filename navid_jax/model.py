@@ -1,0 +1,143 @@
+"""NaVid: encode_frame (each frame through the ViT once) + the LLM over an assembled sequence.
+
+Axis legend: B batch, F frames, P patches, Dv vision width, D LLM width, L instruction
+tokens, T sequence tokens, V vocab, Nh / Nc tokens per history / current frame.
+
+Parameters: {'vision', 'qformer', 'context', 'projector', 'llm'} ('qformer' and
+'context' only with cfg.use_context_token). Per frame:
+  patches X = ViT(frame)                                        [P, Dv]  (un-normed)
+  context token = P_Q(mean_m softmax(Q K(X)^T) X), Q = QFormer(ln(X), instruction)  [1, D]
+  history tokens = [ctx] + proj(GridPool_hg(X)) [+ <IMG_SEP>]   [Nh, D]
+  current tokens = [ctx] + proj(GridPool_cg(X))                 [Nc, D]
+(LLaMA-VID/NaVid pool the un-normed features and feed ln_vision(X) to the Q-Former.)
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax import llm, pooling, qformer, sequence, vision
+from navid_jax.config import SPECIAL_TOKENS, NaVidConfig
+from navid_jax.layers import GeluMLP
+
+Params = dict[str, Any]
+
+
+def _projector(cfg: NaVidConfig, dtype=jnp.float32) -> GeluMLP:
+  """mlp2x_gelu: Linear(Dv, D) -> GELU -> Linear(D, D)."""
+  return GeluMLP(hidden=cfg.llm.width, out=cfg.llm.width, dtype=dtype)
+
+
+def init_params(key: jax.Array, cfg: NaVidConfig) -> Params:
+  """Random fp32 parameters of the whole model."""
+  kv, kq, kc, kp, kl = jax.random.split(key, 5)
+  dv = cfg.vision.width
+  params = {
+      'vision': vision.init_vision(kv, cfg.vision),
+      'projector': _projector(cfg).init(kp, jnp.zeros((1, dv)))['params'],
+      'llm': llm.init_params(cfg.llm, kl),
+  }
+  if cfg.use_context_token:
+    params['qformer'] = qformer.init_qformer(kq, cfg.qformer, dv)
+    params['context'] = qformer.init_context_token(kc, cfg.qformer.width, dv, cfg.llm.width)
+  return params
+
+
+def abstract_params(cfg: NaVidConfig) -> Params:
+  """ShapeDtypeStructs of the parameters, without allocating them."""
+  return jax.eval_shape(lambda k: init_params(k, cfg), jax.random.key(0))
+
+
+def num_params(tree: Any) -> int:
+  return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def check_instruction(cfg: NaVidConfig, ids_BL: Any, mask_BL: Any) -> None:
+  shp = np.shape(ids_BL)
+  if len(shp) != 2 or shp[1] != cfg.max_instruction_len:
+    raise ValueError(f'instruction ids must be [B, {cfg.max_instruction_len}] (max_instruction_len), '
+                     f'got shape {shp}')
+  if np.shape(mask_BL) != shp:
+    raise ValueError(f'instruction mask must match ids shape {shp}, got {np.shape(mask_BL)}')
+
+
+def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, instr_ids_BL: jax.Array,
+                  instr_mask_BL: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Frames uint8 [B,H,W,3] (one per row, with that row's instruction) ->
+  (history tokens [B,Nh,D], current tokens [B,Nc,D]) in the compute dtype."""
+  dt = cfg.compute_dtype
+  x_BPE = vision.encode(params['vision'], cfg.vision, frames_BHW3, dt, final_norm=False)
+  b, d = x_BPE.shape[0], cfg.llm.width
+  grid = cfg.vision.grid
+  proj = _projector(cfg, dt)
+  hist = proj.apply({'params': params['projector']}, pooling.grid_pool(x_BPE, grid, cfg.history_grid))
+  cur = proj.apply({'params': params['projector']}, pooling.grid_pool(x_BPE, grid, cfg.current_grid))
+  if cfg.use_context_token:
+    check_instruction(cfg, instr_ids_BL, instr_mask_BL)
+    xn = vision.post_layernorm(params['vision'], cfg.vision, x_BPE, dt)
+    q_BMC = qformer.qformer(params['qformer'], cfg.qformer, xn, instr_ids_BL, instr_mask_BL, dt)
+    ctx_BD = qformer.context_token(params['context'], q_BMC, x_BPE, d, dt)[:, None]
+    hist = jnp.concatenate([ctx_BD, hist], axis=1)
+    cur = jnp.concatenate([ctx_BD, cur], axis=1)
+  if cfg.use_image_sep:
+    sep = SPECIAL_TOKENS.index('<IMG_SEP>')
+    sep_BD = llm.embed(params['llm'], jnp.full((b, 1), sep, jnp.int32), dt)
+    hist = jnp.concatenate([hist, sep_BD], axis=1)
+  return hist.astype(dt), cur.astype(dt)
+
+
+def encode_episode(params: Params, cfg: NaVidConfig, frames_BFHW3: jax.Array,
+                   instr_ids_BL: jax.Array, instr_mask_BL: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """All frames of B episodes -> (hist [B,F,Nh,D], cur [B,F,Nc,D]); each frame encoded once."""
+  b, f = frames_BFHW3.shape[:2]
+  rep = lambda a: jnp.repeat(jnp.asarray(a), f, axis=0)
+  h, c = encode_frames(params, cfg, frames_BFHW3.reshape((b * f,) + frames_BFHW3.shape[2:]),
+                       rep(instr_ids_BL), rep(instr_mask_BL))
+  return h.reshape(b, f, *h.shape[1:]), c.reshape(b, f, *c.shape[1:])
+
+
+def sequence_embeds(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
+                    cur_BFND: jax.Array) -> jax.Array:
+  """Assembled input embeddings [B,T,D] for a batch of TokenMeta [B,T]."""
+  text = llm.embed(params['llm'], jnp.asarray(meta.ids), cfg.compute_dtype)
+  return jax.vmap(sequence.assemble)(meta, text, hist_BFND, cur_BFND)
+
+
+def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
+                     cur_BFND: jax.Array, return_logits: bool = True):
+  """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
+  emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
+  mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+  logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
+                                  dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
+  return logits, hidden
+
+
+class Batch(NamedTuple):
+  """A training batch of packed sequences: meta [B,T], frames uint8 [B,F,H,W,3],
+  instruction ids/mask [B,L] (Q-Former text input)."""
+  meta: sequence.TokenMeta
+  frames: jax.Array
+  instr_ids: jax.Array
+  instr_mask: jax.Array
+
+
+def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, dict]:
+  """Next-token cross-entropy on answer tokens only: sum_i w_i CE_i / sum_i w_i, where
+  w = 1/len(answer) per branch, so the loss is the mean over branches of each branch's
+  mean token loss (equal to the mean of the per-sample losses)."""
+  hist, cur = encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask)
+  _, hidden = forward_sequence(params, cfg, batch.meta, hist, cur, return_logits=False)
+  tgt = jnp.asarray(batch.meta.target)
+  w = jnp.asarray(batch.meta.loss_w) * (tgt >= 0)
+  logits = llm.logits_from_hidden(params['llm'], cfg.llm, hidden)
+  logp = jax.nn.log_softmax(logits, axis=-1)
+  ce = -jnp.take_along_axis(logp, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
+  n_branches = jnp.maximum(jnp.sum(w), 1e-6)
+  loss = jnp.sum(w * ce) / n_branches
+  correct = (jnp.argmax(logits, -1) == tgt) & (w > 0)
+  tok_acc = jnp.sum(correct) / jnp.maximum(jnp.sum(w > 0), 1)
+  return loss, {'loss': loss, 'token_acc': tok_acc, 'branches': jnp.sum(w)}

@@ -1,0 +1,169 @@
+"""The incremental agent equals a from-scratch forward over sequence.py's sequences."""
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from navid_jax import agent as agent_lib
+from navid_jax import actions, model, sequence
+
+_spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
+helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(helpers)
+
+F = 10  # frames per test episode; capacity 4 makes the ring wrap twice
+L = 400  # padded length of from-scratch sequences: one compile for all
+
+
+_jit_forward = jax.jit(model.forward_sequence, static_argnums=(1,))
+
+
+def _forward(params, cfg, m, hist, cur):
+  return _jit_forward(params, cfg, jax.tree_util.tree_map(jnp.asarray, sequence.stack([m])), hist, cur)
+
+
+@pytest.fixture(scope='module')
+def setup():
+  tok = helpers.tokenizer()
+  cfg, params = helpers.tiny(history_capacity=4)
+  ag = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60))
+  instr = [tok.encode_instruction(t, cfg.max_instruction_len) for t in helpers.TEXTS[:3]]
+  frames = jax.random.randint(jax.random.key(1), (3, F, 32, 32, 3), 0, 256).astype(jnp.uint8)
+  # Forced actions keep episodes alive and mix queue lengths (1..3 primitives).
+  forced = np.array([[1 + (t + b) % 9 for b in range(3)] for t in range(F)], np.int32)
+  return tok, cfg, params, ag, instr, frames, forced
+
+
+def _run(ag, params, instr, frames, forced, rows):
+  st = ag.reset(params, [instr[b] for b in rows])
+  infos, prims = [], []
+  for t in range(F):
+    st, prim, info = ag.act(params, st, frames[rows, t], jax.random.key(t), jnp.asarray(forced[t, rows]))
+    infos.append(jax.device_get(info))
+    prims.append(np.asarray(prim))
+  return st, infos, np.stack(prims, 1)
+
+
+@pytest.fixture(scope='module')
+def batched(setup):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  return _run(ag, params, instr, frames, forced, [0, 1, 2])
+
+
+def test_agent_logits_equal_from_scratch_forward(setup, batched):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  _, infos, _ = batched
+  ids, msk = helpers.instruction_arrays(cfg, instr)
+  hist, cur = model.encode_episode(params, cfg, frames, jnp.asarray(ids), jnp.asarray(msk))
+  checked = 0
+  for t in range(F):
+    for b in range(3):
+      if not infos[t].queried[b]:
+        continue
+      m = sequence.build_step(ag.tp, t, ag.tp.nav_prompt(instr[b]), length=L)
+      lg, _ = _forward(params, cfg, m, hist[b:b + 1], cur[b:b + 1])
+      ref = np.asarray(lg[0, int((m.kind != sequence.PAD).sum()) - 1])
+      np.testing.assert_allclose(infos[t].logits[b], ref, atol=2e-5 * max(1.0, np.abs(ref).max()))
+      checked += 1
+  assert checked >= 8 and any(infos[t].queried.any() for t in range(ag.C + 1, F))  # after the wrap
+
+
+def test_candidate_scores_equal_from_scratch(setup):
+  """The chosen candidate is the argmax of per-candidate log-likelihoods computed without cache."""
+  tok, cfg, params, ag, instr, frames, forced = setup
+  st = ag.reset(params, instr[:1])
+  st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
+  ids, msk = helpers.instruction_arrays(cfg, instr[:1])
+  hist, cur = model.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
+  scores = []
+  for a in actions.all_actions(cfg.actions):
+    ans = actions.answer_ids(tok, a, cfg.actions)
+    m = sequence.build_step(ag.tp, 0, ag.tp.nav_prompt(instr[0]), ans, length=L)
+    lg, _ = _forward(params, cfg, m, hist, cur)
+    logp = jax.nn.log_softmax(lg[0], -1)
+    sel = m.target >= 0
+    scores.append(float(jnp.sum(logp[np.nonzero(sel)[0], m.target[sel]])))
+  assert int(info.action[0]) == int(np.argmax(scores))
+
+
+def test_batched_equals_one_by_one(setup, batched):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  _, infos, prims = batched
+  for b in range(3):
+    _, infos_b, prims_b = _run(ag, params, instr, frames, forced, [b])
+    np.testing.assert_array_equal(prims_b[0], prims[b])
+    for t in range(F):
+      assert infos_b[t].queried[0] == infos[t].queried[b]
+      assert infos_b[t].action[0] == infos[t].action[b]
+      if infos[t].queried[b]:
+        np.testing.assert_allclose(infos_b[t].logits[0], infos[t].logits[b], atol=1e-4)
+
+
+def test_forward_primitives_follow_forced_actions(setup, batched):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  _, infos, prims = batched
+  table = actions.primitives_table(cfg.actions)
+  for b in range(3):
+    queue = []
+    for t in range(F):
+      if infos[t].queried[b]:
+        assert not queue
+        queue = [p for p in table[forced[t, b]] if p >= 0]
+      assert prims[b, t] == queue.pop(0)
+
+
+def test_act_inside_scan_and_step_cap(setup):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  capped = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=4))
+  st = capped.reset(params, instr[:2])
+
+  def body(st, xs):
+    frame, key = xs
+    st, prim, info = capped.act_fn(params, st, frame, key, jnp.full((2,), 1, jnp.int32))
+    return st, prim
+
+  keys = jax.random.split(jax.random.key(0), 6)
+  st, prims = jax.jit(lambda st: jax.lax.scan(body, st, (jnp.swapaxes(frames[:2, :6], 0, 1), keys)))(st)
+  prims = np.asarray(prims).T
+  np.testing.assert_array_equal(prims[:, :3], 1)       # forward while under the cap
+  np.testing.assert_array_equal(prims[:, 3:], 0)       # forced stop at the cap, then stop
+  assert bool(st.done.all()) and (np.asarray(st.steps) == 4).all()
+
+
+def test_greedy_decoding_matches_argmax_chain(setup):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  greedy = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(decode='greedy', max_steps=60))
+  st = greedy.reset(params, instr[:1])
+  st, prim, info = greedy.act(params, st, frames[:1, 0], jax.random.key(0))
+  # Reference: greedy decoding by repeated full forwards.
+  ids, msk = helpers.instruction_arrays(cfg, instr[:1])
+  hist, cur = model.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
+  answer = []
+  for _ in range(3):
+    m = sequence.build_step(greedy.tp, 0, greedy.tp.nav_prompt(instr[0]) + answer, length=L)
+    lg, _ = _forward(params, cfg, m, hist, cur)
+    answer.append(int(jnp.argmax(lg[0, int((m.kind != sequence.PAD).sum()) - 1, :tok.vocab_size])))
+  np.testing.assert_array_equal(np.asarray(info.answer[0, :3]), answer)
+  # A random model's free text rarely parses: then it is reported invalid and executes stop.
+  if bool(info.invalid[0]):
+    assert int(prim[0]) == 0
+
+
+def test_bad_input_raises_clear_errors(setup):
+  tok, cfg, params, ag, instr, frames, forced = setup
+  st = ag.reset(params, instr[:2])
+  with pytest.raises(ValueError, match=r'\[B,H,W,3\]=\[2,32,32,3\]'):
+    ag.act(params, st, frames[:1, 0], jax.random.key(0))
+  with pytest.raises(ValueError, match='uint8'):
+    ag.act(params, st, frames[:2, 0].astype(jnp.float32), jax.random.key(0))
+  with pytest.raises(ValueError, match='empty'):
+    ag.reset(params, [instr[0], []])
+  with pytest.raises(ValueError, match='max_instruction_len'):
+    ag.reset(params, [list(range(5, 5 + cfg.max_instruction_len + 1))])
+  with pytest.raises(ValueError, match='max_len'):
+    agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=10_000))
+  with pytest.raises(ValueError, match='decode'):
+    agent_lib.AgentConfig(decode='beam')

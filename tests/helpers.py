@@ -1,0 +1,39 @@
+"""Shared tiny fixtures for model-level tests: a tokenizer trained on a few sentences,
+the tiny config, random parameters."""
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from navid_jax import actions, model, sequence
+from navid_jax.config import get_config
+from navid_jax.tokenizer import train_bpe
+
+TEXTS = [
+    'walk past the red sofa and turn left into the kitchen, stop near the fridge',
+    'go forward through the door, then turn right at the blue table and stop',
+    'exit the bedroom, walk down the hallway and wait by the green plant',
+] * 20
+
+
+@functools.lru_cache(maxsize=None)
+def tokenizer():
+  texts = TEXTS + [actions.format_action(a) for a in actions.all_actions()] * 5
+  texts += [sequence.NAV_PROMPT, sequence.REASON_PROMPT, 'USER: ASSISTANT:']
+  return train_bpe(texts, 400)
+
+
+@functools.lru_cache(maxsize=None)
+def tiny(**overrides):
+  cfg = get_config('tiny', **overrides)
+  return cfg, model.init_params(jax.random.key(0), cfg)
+
+
+def instruction_arrays(cfg, instrs):
+  ids = np.zeros((len(instrs), cfg.max_instruction_len), np.int32)
+  msk = np.zeros_like(ids, bool)
+  for b, ins in enumerate(instrs):
+    ids[b, :len(ins)], msk[b, :len(ins)] = ins, True
+  return ids, msk
