@@ -1,0 +1,73 @@
+"""Whole-model properties: navid_7b size by eval_shape, frame encoding shapes and switches."""
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from navid_jax import model
+from navid_jax.config import get_config
+
+_spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
+helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(helpers)
+
+
+def _eva_vit_g(depth=39, d=1408, mlp=6144, patch=14, grid=16):
+  block = d * 3 * d + 2 * d + d * d + d + 4 * d + d * mlp + mlp + mlp * d + d
+  return depth * block + patch * patch * 3 * d + d + d + (grid * grid + 1) * d + 2 * d
+
+
+def _instructblip_qformer():
+  torch = pytest.importorskip('torch')
+  transformers = pytest.importorskip('transformers')
+  qcfg = transformers.InstructBlipQFormerConfig(vocab_size=30522, hidden_size=768, num_hidden_layers=12,
+                                                num_attention_heads=12, intermediate_size=3072,
+                                                cross_attention_frequency=2, encoder_hidden_size=1408)
+  with torch.device('meta'):
+    m = transformers.InstructBlipQFormerModel(qcfg)
+  return sum(p.numel() for p in m.parameters()) + 32 * 768  # + query tokens
+
+
+def test_navid_7b_parameter_count_without_allocating():
+  cfg = get_config('navid_7b')
+  n = model.num_params(model.abstract_params(cfg))
+  vicuna = 6_738_415_616 + 2 * (cfg.llm.vocab_size - 32000) * 4096
+  projector = 1408 * 4096 + 4096 + 4096 * 4096 + 4096
+  context = 768 * 1408 + 1408 + 1408 * 1408 + 1408 + 1408 * 4096 + 4096
+  want = _eva_vit_g() + _instructblip_qformer() + projector + vicuna + context
+  assert abs(n - want) / want < 0.01, (n, want)
+
+
+def test_encode_frames_shapes_and_switches():
+  tok = helpers.tokenizer()
+  for over, nh, nc in [({}, 5, 17), ({'use_context_token': False}, 4, 16),
+                       ({'use_context_token': False, 'use_image_sep': True}, 5, 16),
+                       ({'history_grid': 1}, 2, 17)]:
+    cfg, params = helpers.tiny(**over)
+    assert (cfg.tokens_per_history_frame, cfg.tokens_per_current_frame) == (nh, nc)
+    assert ('qformer' in params) == cfg.use_context_token
+    ids, msk = helpers.instruction_arrays(cfg, [tok.encode_instruction(helpers.TEXTS[0], cfg.max_instruction_len)] * 2)
+    frames = jnp.zeros((2, 32, 32, 3), jnp.uint8)
+    h, c = jax.jit(model.encode_frames, static_argnums=1)(params, cfg, frames, jnp.asarray(ids), jnp.asarray(msk))
+    assert h.shape == (2, nh, cfg.llm.width) and c.shape == (2, nc, cfg.llm.width)
+
+
+def test_context_token_depends_on_instruction():
+  tok = helpers.tokenizer()
+  cfg, params = helpers.tiny()
+  frames = jax.random.randint(jax.random.key(0), (2, 32, 32, 3), 0, 256).astype(jnp.uint8)
+  ins = [tok.encode_instruction(t, cfg.max_instruction_len) for t in helpers.TEXTS[:2]]
+  ids, msk = helpers.instruction_arrays(cfg, ins)
+  h, _ = model.encode_frames(params, cfg, jnp.stack([frames[0]] * 2), jnp.asarray(ids), jnp.asarray(msk))
+  assert not np.allclose(h[0, 0], h[1, 0])      # context token: instruction-queried
+  np.testing.assert_allclose(h[0, 1:], h[1, 1:], atol=1e-6)  # pooled tokens: instruction-agnostic
+
+
+def test_bad_instruction_shape_raises():
+  cfg, params = helpers.tiny()
+  with pytest.raises(ValueError, match='max_instruction_len'):
+    model.encode_frames(params, cfg, jnp.zeros((1, 32, 32, 3), jnp.uint8), jnp.zeros((1, 5), jnp.int32),
+                        jnp.ones((1, 5), bool))
