@@ -17,7 +17,7 @@ class SimConfig:
   # Plan: slot counts (fixed shapes).
   max_rooms: int = 6
   max_doors: int = 8
-  max_walls: int = 32            # wall box slots (wall segments between doorways)
+  max_walls: int = 40            # wall slab slots: >= 6 * max_rooms - 2 (4 per room + 2 per door)
   max_objects: int = 12          # furniture slots
   geoms_per_object: int = 4      # primitive geoms per furniture slot
   apartment_size: float = 10.0   # metres, square plan [0, size]^2
@@ -64,7 +64,7 @@ class SimConfig:
 
 
 PRESETS = {
-    'tiny': SimConfig(max_rooms=4, max_doors=4, max_walls=16, max_objects=6,
+    'tiny': SimConfig(max_rooms=4, max_doors=4, max_walls=24, max_objects=6,
                       image_size=32, apartment_size=8.0, max_steps=120),
     'small': SimConfig(),
     'base': SimConfig(image_size=112, max_steps=400),

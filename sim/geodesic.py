@@ -8,8 +8,8 @@ square [0, size]^2; its centre is ((ix+0.5)*res, (iy+0.5)*res). Arrays are [Y, X
 
 A cell is occupied when its centre is within `robot_radius + nav_margin` of the 2D
 footprint of an enabled non-floor geom (walls and furniture; every geom is treated
-as reaching the floor, so the space under a table top counts as blocked - a
-conservative choice). The field is the shortest path length over the free cells with
+as reaching the floor, so the space under a table top, or under a plant's ellipsoid
+foliage, which sim.scenes makes visual only, counts as blocked - a conservative choice). The field is the shortest path length over the free cells with
 16 moves (4 axial, 4 diagonal, 8 knight moves, each weighted by its Euclidean length),
 which keeps the metric error against true Euclidean geodesics to about 3%, where
 8-neighbour moves give up to 8%. It is computed by Jacobi relaxation under
@@ -209,9 +209,10 @@ def trace_path(field_YX: jax.Array, start_xy: jax.Array, cfg: SimConfig,
 
   Returns (path f32[K,2] cell centres with K = max_len, length i32). The first point is
   the start's cell (or its best finite cell in the 5x5 window when that one is
-  occupied); each next point is the move of least field value, until no move lowers
-  it (the target's seed cells). Entries past `length` repeat the last point. An
-  unreachable start gives length 1.
+  occupied). Each step goes to the neighbour of least value + move length, the cell's
+  shortest-path parent, so the path length equals the drop in field value; it stops
+  where no move lowers the value (the target's seed cells). Entries past `length`
+  repeat the last point. An unreachable start gives length 1.
   """
   n = cfg.grid_cells
   res = cfg.grid_res
@@ -231,8 +232,8 @@ def trace_path(field_YX: jax.Array, start_xy: jax.Array, cfg: SimConfig,
     inb = jnp.all((nb >= 0) & (nb < n), axis=-1)
     nbc = jnp.clip(nb, 0, n - 1)
     v = jnp.where(inb, field_YX[nbc[:, 0], nbc[:, 1]], jnp.inf)
-    # Least value; ties broken toward the shorter move.
-    k = jnp.argmin(v + 1e-4 * mlen)
+    # The shortest-path parent: least value + move length.
+    k = jnp.argmin(v + mlen)
     better = v[k] < field_YX[cell[0], cell[1]] - 1e-6
     moving = moving & better
     new = jnp.where(moving, nbc[k], cell)

@@ -14,9 +14,10 @@ Conventions (shared with the robot camera of `sim.mjcf` and with `mujoco.mj_ray`
   returns), NOT z-depth; `inf` on a miss.
 - geom_id: the scene slot g in [0, G) of the first surface hit, -1 on a miss.
 
-The kernel is one dense [P, G] computation per world: every ray against every geom in
-the geom's local frame (yaw-rotated), then a single (distance, slot) min-reduction over G,
-which XLA fuses with the element-wise producers, so no [P, G] array is stored. Shading
+The kernel is one dense [G, P] computation per world: every ray against every geom in
+the geom's local frame (yaw-rotated), then one (distance, slot) min-reduction over G that
+XLA can fuse with its element-wise producers (on GPU: one thread per pixel looping over
+geoms). Floor and wall slots are boxes by layout and take a cheaper box-only test. Shading
 (Lambert from a fixed key light, a camera headlight, ambient, distance falloff) runs on
 [P] after the reduction. All fp32: depth parity with MuJoCo needs it.
 """
@@ -128,64 +129,121 @@ def _geoms(scene: Scene, origin: jax.Array) -> _Geoms:
                 scene.geom_enabled.astype(bool))
 
 
+# Layout of the ray-geom pair arrays: [G,P] (0, the min over G is a major-axis reduction)
+# or [P,G] (1). Both are correct (tested with 0); a knob for tuning on a new device.
+GEOM_AXIS = 0
+
+
+def _col(v):
+  """Per-geom values f32[G] (or [G,3] sliced) broadcastable against pair arrays."""
+  return v[:, None] if GEOM_AXIS == 0 else v[None, :]
+
+
+def _pix(v):
+  """Per-pixel values f32[P] broadcastable against pair arrays."""
+  return v[None, :] if GEOM_AXIS == 0 else v[:, None]
+
+
 def _to_local(g: _Geoms, d_P3: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-  """Ray directions in every geom's frame: three f32[P,G] (x, y, z components)."""
-  dx, dy = d_P3[:, 0:1], d_P3[:, 1:2]
-  return (dx * g.cos + dy * g.sin, -dx * g.sin + dy * g.cos,
-          jnp.broadcast_to(d_P3[:, 2:3], (d_P3.shape[0], g.cos.shape[0])))
+  """Ray directions in every geom's frame: three f32[G,P] (x, y, z components)."""
+  dx, dy, dz = (_pix(d_P3[:, k]) for k in range(3))
+  c, s = _col(g.cos), _col(g.sin)
+  return c * dx + s * dy, -s * dx + c * dy, jnp.broadcast_to(dz, jnp.broadcast_shapes(c.shape, dz.shape))
 
 
-def _hit_distance(g: _Geoms, d_P3: jax.Array) -> jax.Array:
-  """Distance along each ray to each geom's surface: f32[P,G], inf where missed."""
-  dl = _to_local(g, d_P3)
-  o = [g.origin[:, k] for k in range(3)]                            # [G] each
-  # Slab: entry = latest of the per-axis entries, exit = earliest exit.
+def _slab(g: _Geoms, dl, o) -> tuple[jax.Array, jax.Array]:
+  """Entry and exit distances of the slab box: f32[G,P] each (entry > exit: missed)."""
   near, far = -_INF, _INF
   for k in range(3):
     inv = 1.0 / jnp.where(jnp.abs(dl[k]) < _TINY, _TINY, dl[k])
-    t1, t2 = (-g.half[:, k] - o[k]) * inv, (g.half[:, k] - o[k]) * inv
+    h = _col(g.half[:, k])
+    t1, t2 = (-h - o[k]) * inv, (h - o[k]) * inv
     near, far = jnp.maximum(near, jnp.minimum(t1, t2)), jnp.minimum(far, jnp.maximum(t1, t2))
+  return near, far
+
+
+def _hit_box(g: _Geoms, d_P3: jax.Array) -> jax.Array:
+  """Distance along each ray to boxes only (the floor and wall slots): f32[G,P], inf = miss."""
+  dl = _to_local(g, d_P3)
+  o = [_col(g.origin[:, k]) for k in range(3)]
+  near, far = _slab(g, dl, o)
+  return jnp.where(_col(g.live) & (near <= far) & (near >= 0.0), near, _INF)
+
+
+def _hit_any(g: _Geoms, d_P3: jax.Array) -> jax.Array:
+  """Distance along each ray to geoms of any supported type: f32[G,P], inf = miss."""
+  dl = _to_local(g, d_P3)
+  col = _col
+  o = [_col(g.origin[:, k]) for k in range(3)]
+  near, far = _slab(g, dl, o)
   # Quadric in scaled coordinates; disc from the closest-approach point (no cancellation).
-  dq = [dl[k] * g.inv_r[:, k] for k in range(3)]
-  oq = [o[k] * g.inv_r[:, k] for k in range(3)]
+  has_quad = col(g.has_quad)
+  dq = [dl[k] * _col(g.inv_r[:, k]) for k in range(3)]
+  oq = [o[k] * _col(g.inv_r[:, k]) for k in range(3)]
   a = jnp.maximum(dq[0] ** 2 + dq[1] ** 2 + dq[2] ** 2, _TINY)
   mid = -(oq[0] * dq[0] + oq[1] * dq[1] + oq[2] * dq[2]) / a
   p2 = sum((oq[k] + mid * dq[k]) ** 2 for k in range(3))
   halfw = jnp.sqrt(jnp.maximum(1.0 - p2, 0.0) / a)
-  quad_ok = ~g.has_quad | (p2 <= 1.0)
-  near_q = jnp.where(g.has_quad, mid - halfw, -_INF)
+  quad_ok = ~has_quad | (p2 <= 1.0)
+  near_q = jnp.where(has_quad, mid - halfw, -_INF)
   enter = jnp.maximum(near, near_q)
-  leave = jnp.minimum(far, jnp.where(g.has_quad, mid + halfw, _INF))
+  leave = jnp.minimum(far, jnp.where(has_quad, mid + halfw, _INF))
   t_body = jnp.where(quad_ok & (enter <= leave) & (enter >= 0.0), enter, _INF)
-  # Capsule end sphere: the one on the side where the ray enters the infinite cylinder.
+  # Capsule end sphere: the one on the side where the ray enters the infinite cylinder
+  # (inside the cylinder the ray moves monotonically in z, and each end disk lies inside
+  # its sphere, so the other sphere is never hit first).
   z_in = o[2] + jnp.maximum(near_q, 0.0) * dl[2]
-  oc = [o[0], o[1], o[2] - jnp.where(z_in >= 0.0, g.cap_h, -g.cap_h)]
+  h, r = col(g.cap_h), col(g.cap_r)
+  oc = [o[0], o[1], o[2] - jnp.where(z_in >= 0.0, h, -h)]
   b = oc[0] * dl[0] + oc[1] * dl[1] + oc[2] * dl[2]
   pc2 = sum((oc[k] - b * dl[k]) ** 2 for k in range(3))
-  t_cap = -b - jnp.sqrt(jnp.maximum(g.cap_r ** 2 - pc2, 0.0))
-  cap_ok = g.is_cap & (pc2 <= g.cap_r ** 2) & (t_cap >= 0.0)
+  t_cap = -b - jnp.sqrt(jnp.maximum(r * r - pc2, 0.0))
+  cap_ok = col(g.is_cap) & (pc2 <= r * r) & (t_cap >= 0.0)
   t = jnp.minimum(t_body, jnp.where(cap_ok, t_cap, _INF))
-  return jnp.where(g.live, t, _INF)
+  return jnp.where(col(g.live), t, _INF)
 
 
-def _min_reduce(t_PG: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Nearest hit per ray: (distance f32[P], slot i32[P]); ties go to the lower slot, as mj_ray."""
-  idx = jax.lax.broadcasted_iota(jnp.int32, t_PG.shape, 1)
+def _min_reduce(t_GP: jax.Array, first: int = 0) -> tuple[jax.Array, jax.Array]:
+  """Nearest hit per ray: (distance f32[P], slot i32[P], slots numbered from `first`).
+
+  Ties go to the lower slot, as in mj_ray; misses give (inf, -1).
+  """
+  idx = jax.lax.broadcasted_iota(jnp.int32, t_GP.shape, GEOM_AXIS) + first
 
   def pick(x, y):
     take = (y[0] < x[0]) | ((y[0] == x[0]) & (y[1] < x[1]))
     return jnp.where(take, y[0], x[0]), jnp.where(take, y[1], x[1])
 
-  t, gid = jax.lax.reduce((t_PG, idx), (_INF, jnp.int32(2 ** 30)), pick, (1,))
+  t, gid = jax.lax.reduce((t_GP, idx), (_INF, jnp.int32(2 ** 30)), pick, (GEOM_AXIS,))
   return t, jnp.where(jnp.isfinite(t), gid, -1)
 
 
-def cast(scene: Scene, origin: jax.Array, d_P3: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _nearest(g: _Geoms, d_P3: jax.Array, n_box: int) -> tuple[jax.Array, jax.Array]:
+  """Slots [0, n_box) are boxes by layout (floors, walls) and take the cheap box test."""
+  if not 0 <= n_box <= g.cos.shape[0]:
+    raise ValueError(f'n_box must be in [0, G={g.cos.shape[0]}], got {n_box}')
+  head = jax.tree.map(lambda v: v[:n_box], g)
+  tail = jax.tree.map(lambda v: v[n_box:], g)
+  parts = []
+  if n_box:
+    parts.append(_min_reduce(_hit_box(head, d_P3)))
+  if n_box < g.cos.shape[0]:
+    parts.append(_min_reduce(_hit_any(tail, d_P3), first=n_box))
+  if len(parts) == 1:
+    return parts[0]
+  (t0, i0), (t1, i1) = parts
+  take = t1 < t0                                                    # ties: lower slot (head)
+  return jnp.where(take, t1, t0), jnp.where(take, i1, i0)
+
+
+def cast(scene: Scene, origin: jax.Array, d_P3: jax.Array, n_box: int = 0
+         ) -> tuple[jax.Array, jax.Array]:
   """First hit of rays from one origin: distance f32[P] (inf: miss) and slot i32[P] (-1: miss).
 
-  d_P3 must be unit vectors (the distance is then metres along the ray).
+  d_P3 must be unit vectors (the distance is then metres along the ray). Slots
+  [0, n_box) must be boxes (then they take the cheaper box-only test).
   """
-  return _min_reduce(_hit_distance(_geoms(scene, origin), d_P3))
+  return _nearest(_geoms(scene, origin), d_P3, n_box)
 
 
 def _normals(scene: Scene, g: _Geoms, d_P3, t_P, gid_P) -> jax.Array:
@@ -225,9 +283,12 @@ def render(scene: Scene, pose: jax.Array, cfg: SimConfig) -> Frame:
   scene: one `Scene` (no batch axis); pose: f32[3]. Returns Frame(uint8[H,W,3],
   f32[H,W], i32[H,W]) with H = W = cfg.image_size.
   """
+  if scene.geom_type.shape != (cfg.num_geoms,):
+    raise ValueError(f'scene has geom_type shape {scene.geom_type.shape}, expected '
+                     f'({cfg.num_geoms},) = cfg.num_geoms for one world')
   origin, d_P3 = world_rays(pose, cfg)
   g = _geoms(scene, origin)
-  t_P, gid_P = _min_reduce(_hit_distance(g, d_P3))
+  t_P, gid_P = _nearest(g, d_P3, cfg.max_rooms + cfg.max_walls)
   n_P3 = _normals(scene, g, d_P3, t_P, gid_P)
   albedo = scene.geom_rgba[jnp.maximum(gid_P, 0), :3].astype(jnp.float32)
   rgb = shade(albedo, n_P3, d_P3, t_P)

@@ -156,3 +156,24 @@ def random_apartment(cfg: SimConfig, seed: int, n_categories: int = 10,
           break
   rooms_t = [tuple(bx) + (int(t),) for bx, t in zip(rooms, types)]
   return make_scene(cfg, rooms_t, walls, doors, objects)
+
+
+# The standard episode batch of the navigation tests: every train scene once (61), 32
+# val_unseen episodes (the expert test's), 4 each of val_seen, val_unseen_rxr, objectnav.
+# test_episodes and test_expert build it with the same jitted program, so the second
+# module finds it in the persistent compile cache.
+BATCH_SPEC = ((0, 61), (1, 4), (2, 32), (3, 4), (4, 4))
+
+
+def episode_batch(cfg: SimConfig, order=None):
+  """(split ids i32[B], indices i32[B], scenes, episodes) as numpy, B = 105, optionally
+  permuted by `order`."""
+  import jax
+  from sim import episodes
+  sids = np.concatenate([np.full(n, s, np.int32) for s, n in BATCH_SPEC])
+  idx = np.concatenate([np.arange(n, dtype=np.int32) for _, n in BATCH_SPEC])
+  if order is not None:
+    sids, idx = sids[order], idx[order]
+  make = jax.jit(jax.vmap(lambda s, i: episodes.make_episode(s, i, cfg)))
+  scenes, eps = make(jnp.asarray(sids), jnp.asarray(idx))
+  return sids, idx, jax.tree.map(np.asarray, scenes), jax.tree.map(np.asarray, eps)

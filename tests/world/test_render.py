@@ -2,6 +2,7 @@
 
 Axis legend: B worlds, H rows, W columns, P pixels, G geoms.
 """
+import dataclasses
 import os
 import pathlib
 
@@ -12,11 +13,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from sim import mjcf
 from sim import render as R
-from sim.config import SimConfig
+from sim import render_warp as RW
+from sim import scenes as S
+from sim.config import SimConfig, get_sim_config
 from sim.scenes import Scene
 
-CFG = SimConfig(max_rooms=2, max_walls=5, max_objects=4, geoms_per_object=2, image_size=32)
+CFG = SimConfig(max_rooms=2, max_walls=5, max_objects=3, geoms_per_object=2, image_size=32)
 
 # Hand-made room: (type, pos, size, yaw, rgba, label); slot order floors, walls, furniture.
 _B, _S, _C, _E = R.BOX, R.SPHERE, R.CAPSULE, R.ELLIPSOID
@@ -68,11 +72,13 @@ def scene_mjcf(scene: Scene) -> tuple[mujoco.MjModel, np.ndarray]:
     f = lambda v: ' '.join(repr(float(x)) for x in np.atleast_1d(v))
     lines.append(f'<geom name="g{i}" type="{names[int(t)]}" pos="{f(p)}" size="{f(s[:n])}" '
                  f'euler="0 0 {f(y)}" rgba="{f(c)}"/>')
+  lines.append(f'<camera name="robot" pos="0 0 {CFG.camera_height}" fovy="{CFG.fov_deg}" '
+               'xyaxes="0 -1 0 0 0 1"/><light pos="3 2.5 2.4" dir="0 0 -1" directional="true"/>')
   xml = ('<mujoco><compiler angle="radian"/><worldbody>' + '\n'.join(lines)
          + '</worldbody></mujoco>')
   m = mujoco.MjModel.from_xml_string(xml)
   ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f'g{i}')
-                  for i in range(len(lines))])
+                  for i in range(len(lines) - 1)])
   return m, ids
 
 
@@ -100,6 +106,66 @@ def assert_parity(depth, gid, ref_depth, ref_gid, what=''):
   hit = same & (gid >= 0)
   err = np.abs(depth[hit] - ref_depth[hit])
   assert err.max(initial=0.0) <= 1e-3, f'{what}: depth error {err.max():.2e} m, expected <= 1e-3'
+
+
+REAL_CFG = get_sim_config('tiny', image_size=24)
+
+
+@pytest.fixture(scope='module')
+def real():
+  """Sampled apartments, one view per (scene, enabled room): scene index i32[V], poses f32[V,3]."""
+  scenes = S.sample_scenes(jax.random.key(7), 3, REAL_CFG)
+  box, on = np.asarray(scenes.room_box), np.asarray(scenes.room_enabled)
+  idx, poses = [], []
+  for b in range(box.shape[0]):
+    for r in np.flatnonzero(on[b]):
+      idx.append(b)
+      poses.append(((box[b, r, 0] + box[b, r, 2]) / 2, (box[b, r, 1] + box[b, r, 3]) / 2,
+                    1.3 * r + 0.7 * b))
+  idx = np.array(idx)
+  views = jax.tree.map(lambda x: x[idx], scenes)
+  return scenes, idx, np.array(poses, np.float32), R.render_batch(views, jnp.asarray(poses), REAL_CFG)
+
+
+def test_parity_with_mj_ray_on_sampled_scenes(real):
+  """The real template (`sim.mjcf`): geom id == scene slot, robot body excluded."""
+  scenes, idx, poses, frames = real
+  models = {}
+  for v, b in enumerate(idx):
+    if b not in models:
+      models[b] = mjcf.scene_to_mjmodel(jax.tree.map(lambda x: np.asarray(x[b]), scenes), REAL_CFG)
+    slot_of_mj = {g: g for g in range(REAL_CFG.num_geoms)}
+    ref_depth, ref_gid = mj_ray_frame(models[b], slot_of_mj, poses[v], REAL_CFG, mjcf.ROBOT_BODY)
+    assert_parity(frames.depth[v], frames.geom_id[v], ref_depth, ref_gid, f'scene {b} pose {poses[v]}')
+  assert np.asarray(frames.geom_id >= REAL_CFG.max_rooms + REAL_CFG.max_walls).any(), 'no furniture seen'
+
+
+def test_layout_boxes_first_matches_generic(real):
+  """The box-only path for floor/wall slots equals the all-types path."""
+  scenes, idx, poses, _ = real
+  one = jax.tree.map(lambda x: x[idx[0]], scenes)
+  origin, dirs = R.world_rays(jnp.asarray(poses[0]), REAL_CFG)
+  cast = jax.jit(R.cast, static_argnames='n_box')
+  t0, g0 = cast(one, origin, dirs, n_box=0)
+  t1, g1 = cast(one, origin, dirs, n_box=REAL_CFG.max_rooms + REAL_CFG.max_walls)
+  np.testing.assert_array_equal(np.asarray(g0), np.asarray(g1))
+  np.testing.assert_allclose(np.asarray(t0), np.asarray(t1), rtol=1e-6)
+  assert (S.geom_types(REAL_CFG)[:REAL_CFG.max_rooms + REAL_CFG.max_walls] == R.BOX).all()
+
+
+@pytest.mark.skipif(not RW.warp_available(), reason='warp-lang not installed')
+def test_warp_backend_agrees(real):
+  """MJX's Warp renderer over the same (per-world different) scenes: ids and depth."""
+  scenes, idx, poses, frames = real
+  template = mjcf.scene_to_mjmodel(jax.tree.map(lambda x: np.asarray(x[0]), scenes), REAL_CFG)
+  cam = mujoco.mj_name2id(template, mujoco.mjtObj.mjOBJ_CAMERA, 'eye')
+  rw = RW.make_warp_renderer(template, np.arange(REAL_CFG.num_geoms), REAL_CFG, len(idx), cam)
+  views = jax.tree.map(lambda x: x[idx], scenes)
+  out = RW.render_warp(rw, views, jnp.asarray(poses), REAL_CFG)
+  assert out.rgb.shape == frames.rgb.shape and out.rgb.dtype == jnp.uint8
+  for v in range(len(idx)):
+    assert_parity(out.depth[v], out.geom_id[v], np.asarray(frames.depth[v]).ravel(),
+                  np.asarray(frames.geom_id[v]).ravel(), f'warp vs jax, view {v}')
 
 
 @pytest.fixture(scope='module')
@@ -199,8 +265,20 @@ def test_bad_input_is_rejected(scene):
     R.render_batch(jax.tree.map(lambda x: x[None], scene), jnp.zeros((1, 2)), CFG)
 
 
+def test_writes_png_frames_of_sampled_scenes(real, tmp_path):
+  scenes, idx, poses, _ = real
+  cfg = dataclasses.replace(REAL_CFG, image_size=96)
+  views = jax.tree.map(lambda x: x[idx], scenes)
+  rgb = np.asarray(R.render_batch(views, jnp.asarray(poses), cfg, rgb_only=True))
+  path = tmp_path / 'render_sampled.png'
+  if os.environ.get('NAVID_RENDER_PNG_DIR'):
+    path = pathlib.Path(os.environ['NAVID_RENDER_PNG_DIR']) / path.name
+  Image.fromarray(np.concatenate(list(rgb), axis=1)).save(path)
+  assert Image.open(path).size == (len(idx) * 96, 96)
+
+
 def test_writes_png_frames(scene, tmp_path):
-  cfg = SimConfig(max_rooms=2, max_walls=5, max_objects=4, geoms_per_object=2, image_size=96)
+  cfg = dataclasses.replace(CFG, image_size=96)
   b = len(POSES)
   scenes = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), scene)
   rgb = np.asarray(R.render_batch(scenes, jnp.asarray(POSES), cfg, rgb_only=True))

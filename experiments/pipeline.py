@@ -1,0 +1,225 @@
+"""Glue between the simulator and the model: on-device collection, evaluation rollouts,
+and training samples. It lives in `experiments` because it is the one place allowed to
+import both `sim` and `navid_jax` (they meet here only in arrays).
+
+Axis legend: B worlds, T primitive steps (sim max_steps), H = W image size, Wp waypoints.
+
+- `worlds(split, indices)`: scenes + episodes, batched on device; instruction texts on host.
+- `collect_oracle(...)`: one `lax.scan` over T of vmapped env + expert -> frames, primitives.
+- `rollout_agent(...)`: one `lax.scan` over T of the incremental agent and the vmapped env,
+  with the expert's action executed with probability beta at each query (DAgger), every
+  visited query state labelled with the expert's merged action; also evaluation (beta=0).
+- `trajectory_branches` / `make_packs`: trajectories -> packed training sequences.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax import actions, model, sequence
+from navid_jax.config import NaVidConfig
+from sim import env as env_lib
+from sim import episodes as ep_lib
+from sim import expert as expert_lib
+from sim import geodesic, instructions, mjcf
+from sim.config import SimConfig
+
+
+class Worlds(NamedTuple):
+  scenes: Any               # sim.scenes.Scene, batched [B]
+  episodes: Any             # sim.episodes.Episode, batched [B]
+  texts: list[str]          # instruction per world
+  qa: list[list[tuple[str, str]]]  # scene-QA pairs per world (co-training)
+
+
+@functools.lru_cache(maxsize=None)
+def _make_batch_fn(scfg: SimConfig, seed: int):
+  return jax.jit(jax.vmap(lambda s, i: ep_lib.make_episode(s, i, scfg, seed)))
+
+
+def worlds(split: str, indices: Sequence[int], scfg: SimConfig, seed: int = 0, qa: bool = False) -> Worlds:
+  """Episodes `indices` of `split` (deterministic in split, index, seed)."""
+  if split not in ep_lib.SPLITS:
+    raise ValueError(f'unknown split {split!r}; expected one of {ep_lib.SPLITS}')
+  idx = jnp.asarray(np.asarray(indices, np.int32))
+  sid = jnp.full(idx.shape, ep_lib.split_id(split), jnp.int32)
+  scenes, eps = _make_batch_fn(scfg, seed)(sid, idx)
+  s_np, e_np = jax.device_get((scenes, eps))
+  texts, qas = [], []
+  for b in range(len(indices)):
+    sc = type(s_np)(*(x[b] for x in s_np))
+    ep = type(e_np)(*(x[b] for x in e_np))
+    texts.append(instructions.instruction(sc, ep))
+    qas.append(instructions.scene_qa(sc, ep) if qa else [])
+  return Worlds(scenes, eps, texts, qas)
+
+
+def _world_fns(scfg: SimConfig):
+  mx = mjcf.put_template(scfg)
+  step = jax.vmap(lambda st, p: env_lib.step(st, p, scfg, mx))
+  observe = jax.vmap(lambda st: env_lib.observe(st, scfg))
+
+  def expert_setup(scene, ep):
+    occ = geodesic.occupancy_grid(scene, scfg)
+    return occ, expert_lib.waypoint_fields(occ, ep.waypoints, scfg)
+
+  def expert(occ, fields, ep, pose, idx):
+    return expert_lib.expert_action(fields, occ, ep.waypoints, ep.n_waypoints, pose, idx, scfg)
+  return mx, step, observe, jax.vmap(expert_setup), jax.vmap(expert)
+
+
+@functools.lru_cache(maxsize=None)
+def _collect_fn(scfg: SimConfig):
+  mx, step, observe, expert_setup, expert = _world_fns(scfg)
+
+  def run(scenes, eps):
+    state = jax.vmap(lambda s, e: env_lib.reset(s, e, scfg))(scenes, eps)
+    occ, fields = expert_setup(scenes, eps)
+    b = eps.start.shape[0]
+
+    def body(c, _):
+      state, idx = c
+      frame = observe(state)
+      prim, idx = expert(occ, fields, eps, state.pose, idx)
+      live = ~state.done
+      prim = jnp.where(live, prim, 0)
+      state = step(state, prim)
+      return (state, idx), (frame, prim, live)
+
+    (state, _), (frames, prims, live) = jax.lax.scan(body, (state, jnp.zeros((b,), jnp.int32)), None,
+                                                     length=scfg.max_steps)
+    metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
+    return jnp.swapaxes(frames, 0, 1), prims.T, live.T, metrics
+  return jax.jit(run)
+
+
+def collect_oracle(w: Worlds, scfg: SimConfig) -> dict:
+  """Expert trajectories: frames uint8[B,T,H,W,3], primitives i32[B,T], valid bool[B,T]
+  (steps before the episode ended, the STOP step included), lengths, metrics."""
+  frames, prims, valid, metrics = _collect_fn(scfg)(w.scenes, w.episodes)
+  frames, prims, valid, metrics = jax.device_get((frames, prims, valid, metrics))
+  return dict(frames=frames, primitives=prims, valid=valid, lengths=valid.sum(1), metrics=metrics)
+
+
+# ---- training samples ---------------------------------------------------------------------
+
+def trajectory_branches(tok, tp: sequence.Template, cfg: NaVidConfig, instruction: str,
+                        prims: np.ndarray, valid: np.ndarray, *, reasoning: bool = False,
+                        qa: Sequence[tuple[str, str]] = ()) -> tuple[list[int], list[tuple]]:
+  """(instruction ids, branches [(t, prompt ids, answer ids)]) of one trajectory: one
+  action-planning branch per query step (expert primitives merged into language actions),
+  plus optional instruction-reasoning and scene-QA branches at the last frame."""
+  ins = tok.encode_instruction(instruction, cfg.max_instruction_len)
+  act, query = actions.merge_array(prims, valid, cfg.actions)
+  prompt = tp.nav_prompt(ins)
+  out = [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(act[t]), cfg.actions),
+                                             cfg.actions)) for t in np.nonzero(query)[0]]
+  last = int(valid.sum()) - 1
+  if reasoning and last >= 0:
+    out.append((last, tp.text_prompt(tok, sequence.REASON_PROMPT), tok.encode(instruction, add_eos=True)))
+  for q, a in qa:
+    out.append((last, tp.text_prompt(tok, sequence.QA_PROMPT.format(instruction=q)), tok.encode(a, add_eos=True)))
+  return ins, out
+
+
+def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_branches: int,
+               max_answer: int) -> list[sequence.TokenMeta]:
+  """Split a trajectory's branches into packed sequences of at most `max_branches`
+  branches and `length` tokens (answers longer than max_answer tokens are cut at the end,
+  keeping </s>)."""
+  packs, cur = [], []
+  for t, p, a in branches:
+    a = list(a) if len(a) <= max_answer else list(a[:max_answer - 1]) + [a[-1]]
+    trial = cur + [(t, p, a)]
+    if cur and (len(trial) > max_branches or
+                sequence.packed_length(tp, [(x, len(y), len(z)) for x, y, z in trial]) > length):
+      packs.append(sequence.pack_trajectory(tp, cur, length))
+      trial = [(t, p, a)]
+    cur = trial
+  if cur:
+    packs.append(sequence.pack_trajectory(tp, cur, length))
+  return packs
+
+
+# ---- agent rollouts (evaluation, DAgger) -------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+  beta: float = 0.0   # probability that the expert's action is executed at a query
+
+
+def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig):
+  """The expert's next language action from `state`: its primitive, repeated while the
+  expert (looking ahead in copies of the env) keeps choosing it, at most M -> action index."""
+  m = cfg.actions.max_primitives
+  first, idx1 = expert(occ, fields, eps, state.pose, idx)
+  count = jnp.ones_like(first)
+  same = first != 0
+  s, ix = state, idx1
+  for _ in range(m - 1):
+    s = step(s, first)                       # continue the run in a copy of the env
+    nxt, ix = expert(occ, fields, eps, s.pose, ix)
+    same = same & (nxt == first)
+    count = count + same.astype(count.dtype)
+  index = jnp.where(first == 0, 0, 1 + (first - 1) * m + (count - 1))
+  return index.astype(jnp.int32), idx1
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_fn(ag, scfg: SimConfig, beta: float):
+  mx, step, observe, expert_setup, expert = _world_fns(scfg)
+  cfg = ag.cfg
+
+  def run(params, scenes, eps, ast, key):
+    state = jax.vmap(lambda s, e: env_lib.reset(s, e, scfg))(scenes, eps)
+    occ, fields = expert_setup(scenes, eps)
+    b = eps.start.shape[0]
+
+    def body(c, k):
+      state, ast, idx = c
+      frame = observe(state)
+      label, _ = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
+      k1, k2 = jax.random.split(k)
+      use_expert = jax.random.uniform(k1, (b,)) < beta
+      forced = jnp.where(use_expert, label, -1)
+      ast, prim, info = ag.act_fn(params, ast, frame, k2, forced)
+      live = ~state.done
+      prim = jnp.where(live, prim, 0)
+      _, idx = expert(occ, fields, eps, state.pose, idx)
+      state = step(state, prim)
+      return (state, ast, idx), (frame, prim, live, info.queried & live, label, info.action)
+
+    keys = jax.random.split(key, scfg.max_steps)
+    (state, _, _), (frames, prims, live, queried, labels, model_act) = jax.lax.scan(
+        body, (state, ast, jnp.zeros((b,), jnp.int32)), keys)
+    metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
+    sw = lambda x: jnp.swapaxes(x, 0, 1)
+    return dict(frames=sw(frames), primitives=sw(prims), valid=sw(live), queried=sw(queried),
+                labels=sw(labels), model_actions=sw(model_act), metrics=metrics)
+  return jax.jit(run)
+
+
+def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: float = 0.0) -> dict:
+  """Run the agent (expert mixing with prob. beta) in the worlds for scfg.max_steps steps.
+  Returns numpy: frames, primitives, valid, queried, labels (expert action index at every
+  step), model_actions, metrics (per world)."""
+  tok = ag.tok
+  ins = [tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts]
+  ast = ag.reset(params, ins)
+  out = _rollout_fn(ag, scfg, float(beta))(params, w.scenes, w.episodes, ast, key)
+  return jax.device_get(out)
+
+
+def dagger_branches(tok, tp, cfg: NaVidConfig, instruction: str, roll: dict, b: int):
+  """Branches of world b of a DAgger rollout: every visited query state with the expert label."""
+  ins = tok.encode_instruction(instruction, cfg.max_instruction_len)
+  prompt = tp.nav_prompt(ins)
+  q = np.nonzero(roll['queried'][b])[0]
+  return ins, [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(roll['labels'][b, t]),
+                                                                                  cfg.actions), cfg.actions))
+               for t in q]
