@@ -1,0 +1,239 @@
+"""The training job behind `python -m experiments.train` (and the DAgger rounds' training).
+
+Stages, each resumable from the run directory:
+  1. tokenizer: BPE trained on the train split's text only (instructions, prompts, answers,
+     scene QA), saved as run_dir/tokenizer.json;
+  2. oracle collection on device into run_dir/data (atomic, idempotent shards);
+  3. training on packed trajectories (AdamW, warm-up + cosine), with co-training branches
+     (instruction reasoning, scene QA) by ratio, evaluation on fixed val_unseen episodes
+     with the incremental agent every `eval_every` steps, orbax checkpoints (best by SPL).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import pipeline
+from navid_jax import actions, data, model, sequence, train_state
+from navid_jax import agent as agent_lib
+from navid_jax.config import NaVidConfig, get_config
+from navid_jax.tokenizer import Tokenizer, train_bpe
+from sim import episodes as ep_lib
+from sim.config import SimConfig, get_sim_config
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+  """What the job does, beyond the model (NaVidConfig), sim (SimConfig) and optimiser (TrainConfig)."""
+  train_episodes: int = 32       # oracle trajectories collected from the train split
+  collect_batch: int = 16        # worlds per on-device collection call
+  eval_episodes: int = 8         # fixed val_unseen episodes for evaluation on the way
+  eval_split: str = 'val_unseen'
+  pack_len: int = 1536           # tokens per packed sequence (static shape)
+  max_branches: int = 4          # query branches per pack
+  reasoning_ratio: float = 0.1   # share of packs that are instruction reasoning
+  qa_ratio: float = 0.1          # share of packs that are scene QA
+  vocab_size: int = 0            # tokenizer size; 0 = the LLM's vocab_size
+  log_every: int = 10
+  seed: int = 0
+
+  def __post_init__(self):
+    for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
+      if getattr(self, name) < 1:
+        raise ValueError(f'RunConfig.{name}={getattr(self, name)} must be >= 1')
+    if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
+      raise ValueError(f'reasoning_ratio + qa_ratio must lie in [0, 1], got '
+                       f'{self.reasoning_ratio} + {self.qa_ratio}')
+    if self.eval_split not in ep_lib.SPLITS:
+      raise ValueError(f'eval_split {self.eval_split!r} unknown; expected one of {ep_lib.SPLITS}')
+
+
+RUN_PRESETS = {
+    'tiny': RunConfig(),
+    'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=3072,
+                       max_branches=8, log_every=50),
+    'base': RunConfig(train_episodes=8192, collect_batch=256, eval_episodes=256, pack_len=4096,
+                      max_branches=8, log_every=50),
+}
+SIM_PRESET = {'tiny': 'tiny', 'small': 'small', 'base': 'base', 'navid_7b': 'base'}
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+  run_dir: str
+  model: NaVidConfig
+  sim: SimConfig
+  train: train_state.TrainConfig
+  run: RunConfig
+
+
+def make_job(preset: str, run_dir: str, **overrides) -> Job:
+  """Presets by name; overrides keyed 'model', 'sim', 'train', 'run' (dicts of fields)."""
+  if preset not in RUN_PRESETS:
+    raise ValueError(f'unknown preset {preset!r}; expected one of {sorted(RUN_PRESETS)}')
+  sections = {'model': get_config(preset), 'sim': get_sim_config(SIM_PRESET[preset]),
+              'train': train_state.get_train_config(preset), 'run': RUN_PRESETS[preset]}
+  for k, v in overrides.items():
+    if k not in sections:
+      raise ValueError(f'override section {k!r} unknown; expected one of {sorted(sections)}')
+    sections[k] = dataclasses.replace(sections[k], **v)
+  return Job(run_dir, **sections)
+
+
+# ---- stage 1: tokenizer ----------------------------------------------------------------
+
+def tokenizer_texts(w: pipeline.Worlds, cfg: NaVidConfig) -> list[str]:
+  texts = list(w.texts) + [sequence.NAV_PROMPT, sequence.REASON_PROMPT, sequence.QA_PROMPT, 'USER: ASSISTANT:']
+  texts += [actions.format_action(a, cfg.actions) for a in actions.all_actions(cfg.actions)] * 20
+  for pairs in w.qa:
+    texts += [f'{q} {a}' for q, a in pairs]
+  return texts
+
+
+def get_tokenizer(job: Job, w: pipeline.Worlds) -> Tokenizer:
+  path = os.path.join(job.run_dir, 'tokenizer.json')
+  if os.path.exists(path):
+    return Tokenizer.load(path)
+  tok = train_bpe(tokenizer_texts(w, job.model), job.run.vocab_size or job.model.llm.vocab_size)
+  tok.save(path)
+  return tok
+
+
+# ---- stage 2: oracle collection --------------------------------------------------------
+
+def collect(job: Job, ds: data.Dataset, w_all: pipeline.Worlds, tok: Tokenizer, log=print) -> None:
+  """Oracle trajectories for train episodes 0..train_episodes-1, in shards of collect_batch."""
+  n, bs = job.run.train_episodes, job.run.collect_batch
+  for start in range(0, n, bs):
+    sid = f'oracle-{start:07d}'
+    if ds.has_shard(sid):
+      continue
+    idx = list(range(start, min(n, start + bs)))
+    w = pipeline.worlds('train', idx, job.sim, job.run.seed, qa=True)
+    t0 = time.time()
+    d = pipeline.collect_oracle(w, job.sim)
+    ids = [tok.encode_instruction(t, job.model.max_instruction_len) for t in w.texts]
+    ds.append_shard(sid, dict(frames=d['frames'], primitives=d['primitives'], length=d['lengths'],
+                              instruction=w.texts, instr_ids=ids, qa=w.qa, round=0, split='train',
+                              episode_id=[f'train:{i}' for i in idx]))
+    sr = float(np.mean(d['metrics']['success']))
+    log(f'collected {sid}: {len(idx)} oracle episodes, expert SR {sr:.2f}, {time.time() - t0:.1f}s')
+
+
+# ---- stage 3: batches ------------------------------------------------------------------
+
+def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator) -> tuple[list[int], list]:
+  """Branches of one pack of a stored trajectory: a random window of up to max_branches
+  action branches, or (by ratio) an instruction-reasoning or a scene-QA pack."""
+  cfg, rc = job.model, job.run
+  ins = tok.encode_instruction(traj['instruction'], cfg.max_instruction_len)
+  last = int(traj['length']) - 1
+  u = rng.random()
+  if u < rc.reasoning_ratio:
+    return ins, [(last, tp.text_prompt(tok, sequence.REASON_PROMPT), tok.encode(traj['instruction'], add_eos=True))]
+  if u < rc.reasoning_ratio + rc.qa_ratio and traj.get('qa'):
+    q, a = traj['qa'][rng.integers(len(traj['qa']))]
+    return ins, [(last, tp.text_prompt(tok, sequence.QA_PROMPT.format(instruction=q)), tok.encode(a, add_eos=True))]
+  prompt = tp.nav_prompt(ins)
+  qs = np.nonzero(traj['query'][:last + 1])[0]
+  start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
+  br = [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(traj['action'][t]), cfg.actions),
+                                            cfg.actions)) for t in qs[start:start + rc.max_branches]]
+  return ins, br
+
+
+def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> model.Batch:
+  cfg = job.model
+  f_pad = job.sim.max_steps
+  metas, frames, ids = [], [], []
+  for j, i in enumerate(indices):
+    rng = np.random.default_rng([job.train.seed, step, j])
+    traj = ds.trajectory(int(i))
+    ins, br = traj_branches(job, tok, tp, traj, rng)
+    packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
+    metas.append(packs[0])
+    fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
+    fr[:len(traj['frames'])] = traj['frames'][:f_pad]
+    frames.append(fr)
+    ids.append(ins)
+  iid = np.zeros((len(ids), cfg.max_instruction_len), np.int32)
+  msk = np.zeros_like(iid, bool)
+  for b, r in enumerate(ids):
+    iid[b, :len(r)], msk[b, :len(r)] = r, True
+  meta = jax.tree_util.tree_map(jnp.asarray, sequence.stack(metas))
+  return model.Batch(meta, jnp.asarray(np.stack(frames)), jnp.asarray(iid), jnp.asarray(msk))
+
+
+# ---- evaluation ------------------------------------------------------------------------
+
+def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> dict:
+  ag = agent_lib.Agent(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  roll = pipeline.rollout_agent(ag, params, w, job.sim, key)
+  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
+  return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
+              ndtw=m['ndtw'], episodes=len(w.texts))
+
+
+# ---- the job ---------------------------------------------------------------------------
+
+def run(job: Job, log=print) -> dict:
+  """Stages 1-3; returns the final evaluation. Started again on the same run_dir, resumes."""
+  os.makedirs(job.run_dir, exist_ok=True)
+  cfg, rc, tcfg = job.model, job.run, job.train
+  log_path = os.path.join(job.run_dir, 'log.jsonl')
+  def jlog(rec):
+    with open(log_path, 'a') as f:
+      f.write(json.dumps(rec) + '\n')
+  # 1. tokenizer from the train split's text (the episodes we will collect).
+  w_train = pipeline.worlds('train', list(range(min(rc.train_episodes, 256))), job.sim, rc.seed, qa=True)
+  tok = get_tokenizer(job, w_train)
+  tp = sequence.Template.build(tok, cfg)
+  # 2. oracle data.
+  ds = data.Dataset(os.path.join(job.run_dir, 'data'), cfg.actions)
+  ds.cleanup()
+  collect(job, ds, w_train, tok, log)
+  log(f'dataset: {ds.num_trajectories} trajectories, {ds.num_samples} step samples')
+  # 3. train.
+  w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)
+  template = train_state.abstract_train_state(cfg, tcfg)
+  restored = train_state.restore_latest(job.run_dir, template)
+  if restored is None:
+    state, pos = train_state.init_train_state(jax.random.key(tcfg.seed), cfg, tcfg), None
+  else:
+    state, extra = restored
+    pos = extra.get('data_position')
+    log(f'resumed from step {int(state.step)}')
+  ckpt = train_state.open_checkpoints(job.run_dir, cfg, tcfg, tok)
+  step_fn = train_state.jit_train_step(cfg, tcfg)
+  it = ds.batches(tcfg.seed, min(tcfg.batch_size, ds.num_trajectories), pos)
+  result, t0, step = {}, time.time(), int(state.step)
+  while step < tcfg.total_steps:
+    idx, pos = next(it)
+    batch = build_batch(job, tok, tp, ds, idx, step)
+    state, m = step_fn(state, batch)
+    if not bool(m['finite']):
+      raise FloatingPointError(f'non-finite loss or gradient at step {step} (loss {float(m["loss"])})')
+    step += 1
+    if step % rc.log_every == 0 or step == 1:
+      rec = dict(step=step, loss=float(m['loss']), token_acc=float(m['token_acc']), lr=float(m['lr']),
+                 grad_norm=float(m['grad_norm']), sec=round(time.time() - t0, 1))
+      log(' '.join(f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items()))
+      jlog(rec)
+    if step % tcfg.eval_every == 0 or step == tcfg.total_steps:
+      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
+      log(f'eval step {step} on {rc.eval_split}: ' + ' '.join(f'{k} {v:.3f}' for k, v in result.items()))
+      jlog(dict(step=step, eval=result))
+      train_state.save(ckpt, state, {'data_position': pos}, metrics=result)
+    elif step % tcfg.save_every == 0:
+      train_state.save(ckpt, state, {'data_position': pos})
+  ckpt.close()
+  if not result:  # nothing left to train (already finished): evaluate what is there
+    result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
+  return result
