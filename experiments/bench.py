@@ -11,6 +11,7 @@ _TARGETS = {
     'model': 'navid_jax.bench_model',
     'sim': 'sim.benchmark',
     'agent': 'navid_jax.bench_agent',
+    'train': 'navid_jax.bench_train',
 }
 
 

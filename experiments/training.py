@@ -108,14 +108,34 @@ def get_tokenizer(job: Job, w: pipeline.Worlds) -> Tokenizer:
 
 # ---- stage 2: oracle collection --------------------------------------------------------
 
-def collect(job: Job, ds: data.Dataset, w_all: pipeline.Worlds, tok: Tokenizer, log=print) -> None:
+def covered(ds: data.Dataset, prefix: str) -> set[int]:
+  """Episode indices already in shards named `{prefix}-{start}-{end}` (end exclusive)."""
+  out: set[int] = set()
+  for rec in ds.shards:
+    parts = rec['id'].rsplit('-', 2)
+    if len(parts) == 3 and parts[0] == prefix:
+      out.update(range(int(parts[1]), int(parts[2])))
+  return out
+
+
+def missing_chunks(ds: data.Dataset, prefix: str, indices: range, size: int) -> list[list[int]]:
+  """Runs of not yet collected indices, cut into chunks of at most `size` (so a restart
+  with another batch size never collects an episode twice)."""
+  have = covered(ds, prefix)
+  todo = [i for i in indices if i not in have]
+  chunks: list[list[int]] = []
+  for i in todo:
+    if chunks and chunks[-1][-1] == i - 1 and len(chunks[-1]) < size:
+      chunks[-1].append(i)
+    else:
+      chunks.append([i])
+  return chunks
+
+
+def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
   """Oracle trajectories for train episodes 0..train_episodes-1, in shards of collect_batch."""
-  n, bs = job.run.train_episodes, job.run.collect_batch
-  for start in range(0, n, bs):
-    sid = f'oracle-{start:07d}'
-    if ds.has_shard(sid):
-      continue
-    idx = list(range(start, min(n, start + bs)))
+  for idx in missing_chunks(ds, 'oracle', range(job.run.train_episodes), job.run.collect_batch):
+    sid = f'oracle-{idx[0]:07d}-{idx[-1] + 1:07d}'
     w = pipeline.worlds('train', idx, job.sim, job.run.seed, qa=True)
     t0 = time.time()
     d = pipeline.collect_oracle(w, job.sim)
@@ -198,7 +218,7 @@ def run(job: Job, log=print) -> dict:
   # 2. oracle data.
   ds = data.Dataset(os.path.join(job.run_dir, 'data'), cfg.actions)
   ds.cleanup()
-  collect(job, ds, w_train, tok, log)
+  collect(job, ds, tok, log)
   log(f'dataset: {ds.num_trajectories} trajectories, {ds.num_samples} step samples')
   # 3. train.
   w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)

@@ -1,0 +1,67 @@
+"""Evaluate a NaVid checkpoint or a baseline: `python -m experiments.evaluate
+(--run-dir DIR [--checkpoint best|latest|STEP] | --baseline random|forward|expert)
+[--preset tiny] [--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N]
+[--seed S] [--out DIR] [--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy]`.
+
+Runs N episodes per split batched on the device (step cap and forced stop at the sim
+config's max_steps), reports TL, NE, OS, SR, SPL, nDTW, SDTW at success radii 1 m and 3 m,
+the share of valid action outputs and the seconds per step, and writes results.json,
+results.md, episodes.jsonl, media/ (GIF + top-down map of the first K episodes per split)
+and report.html under --out. The logic lives in `experiments/evaluation.py`.
+A missing or unreadable run directory or checkpoint prints the reason and exits 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from experiments import evaluation, training
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog='python -m experiments.evaluate', description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  what = p.add_mutually_exclusive_group(required=True)
+  what.add_argument('--run-dir', help='training run directory (checkpoints/, tokenizer, config)')
+  what.add_argument('--baseline', choices=evaluation.BASELINES)
+  p.add_argument('--checkpoint', default='best', help="'best' (by SPL), 'latest' or a step number")
+  p.add_argument('--preset', default=None, choices=sorted(training.SIM_PRESET),
+                 help='sim preset; default: tiny for baselines, by image size for a run')
+  p.add_argument('--splits', nargs='+', default=list(evaluation.SPLITS), choices=evaluation.SPLITS)
+  p.add_argument('--episodes', type=int, default=8, help='episodes per split')
+  p.add_argument('--seed', type=int, default=0, help='episode sampling and policy randomness')
+  p.add_argument('--out', default=None, help='output directory; default eval/<policy>')
+  p.add_argument('--videos', type=int, default=2, help='episodes per split with a GIF and a map')
+  p.add_argument('--max-steps', type=int, default=None, help='step cap; default: the sim preset')
+  p.add_argument('--batch-size', type=int, default=64, help='worlds per device batch')
+  p.add_argument('--decode', default='candidates', choices=('candidates', 'greedy'))
+  p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
+  return p.parse_args(argv)
+
+
+def main(argv: list[str]) -> int:
+  a = parse(argv)
+  for name in ('episodes', 'batch_size'):
+    if getattr(a, name) < 1:
+      print(f'error: --{name.replace("_", "-")} must be >= 1, got {getattr(a, name)}', file=sys.stderr)
+      return 2
+  try:  # the user's inputs: run directory, checkpoint, preset, step cap
+    if a.run_dir is not None:
+      policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode)
+    else:
+      policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob)
+      scfg = evaluation.sim_config_for(None, a.preset, a.max_steps)
+  except (FileNotFoundError, ValueError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  out = a.out or f'eval/{policy.name}'
+  print(f'NaVid-JAX evaluation: {policy.name} on {a.splits}, {a.episodes} episodes each, '
+        f'step cap {scfg.max_steps} -> {out}', flush=True)
+  results = evaluation.run_evaluation(policy, scfg, out, a.splits, a.episodes, a.seed, a.videos,
+                                      a.batch_size, log=lambda s: print(s, flush=True))
+  print(evaluation.markdown_table(results))
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,505 @@
+"""The evaluator behind `python -m experiments.evaluate`: a NaVid checkpoint or a baseline
+on N episodes per split, batched on the device, with VLN-CE metrics at two success radii.
+
+Axis legend: B worlds of a batch, T = sim max_steps primitive steps, H = W image size,
+K recorded episodes (the first `videos` of each split).
+
+What acts (`Policy.kind`):
+  agent    the incremental NaVid agent of a run directory (`load_agent`); decode
+           'candidates' (valid by construction) or 'greedy' (regex-parsed; an answer that
+           does not parse is counted invalid and executed as stop, `Info.invalid`).
+  random   each step STOP with probability `stop_prob` (default 0.01), else FORWARD /
+           LEFT / RIGHT uniformly; keys per episode index, so a world's actions do not
+           depend on the batch it runs in.
+  forward  FORWARD at every step.
+  expert   the oracle (`sim.expert`, as in `pipeline.collect_oracle`): the upper bound.
+Every policy runs under the same rules: one `lax.scan` of T steps; at step T-1 the
+action is forced to STOP (the agent's own step-cap rule, applied to the baselines too,
+so an episode that reaches the cap counts as stopped where it stands, as in NaVid's
+evaluation); a finished world is stepped with no-ops. The final env states give the
+metrics at both radii (`sim.env.episode_metrics`) and the tracks.
+
+Timing: the rollout is compiled ahead of time (`compile_s`), then run and waited for
+(`rollout_s`). `sec_per_batched_step` = rollout_s / (T x batches): one step of all B
+worlds; `sec_per_episode_step` = rollout_s / (T x B x batches): the brief's wall / (steps x
+episodes), where steps is the scan length T (finished worlds included) and padded
+rows of a last partial batch count as episodes.
+Episodes the sampler could not build (episode.valid False: the step cap leaves no room
+for the minimum geodesic) run as no-ops, are recorded with error=true and left out of the
+means (`sampler_failures`).
+Determinism: numbers depend only on (policy, split, episodes, seed, sim config, batch
+size); timings are the only fields that differ between runs.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import pipeline, training
+from navid_jax import actions, train_state
+from navid_jax import agent as agent_lib
+from navid_jax.config import NaVidConfig
+from sim import config as sim_config
+from sim import env as env_lib
+from sim import episodes as ep_lib
+from sim.config import SimConfig
+
+SPLITS = ('val_seen', 'val_unseen', 'val_unseen_rxr', 'objectnav')
+RADII = (1.0, 3.0)
+BASELINES = ('random', 'forward', 'expert')
+NOT_IMPLEMENTED = ('seq2seq-rgb',)   # the paper's RGB-Seq2Seq baseline: not built yet
+PRIMITIVE_NAMES = {sim_config.STOP: 'stop', sim_config.FORWARD: 'forward',
+                   sim_config.LEFT: 'turn left', sim_config.RIGHT: 'turn right'}
+
+
+def rkey(r: float) -> str:
+  """Dict key of a success radius: 1.0 -> '1.0'."""
+  return f'{float(r):.1f}'
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Policy:
+  """What acts. kind: 'agent' (agent + params) or a baseline name; source: provenance for
+  the report (run_dir, step, decode)."""
+  name: str
+  kind: str
+  agent: Any = None
+  params: Any = None
+  stop_prob: float = 0.01
+  source: dict = dataclasses.field(default_factory=dict)
+
+
+def baseline_policy(name: str, stop_prob: float = 0.01) -> Policy:
+  """A baseline by name (`BASELINES`); stop_prob is the random baseline's per-step STOP chance."""
+  if name in NOT_IMPLEMENTED:
+    raise ValueError(f'baseline {name!r} is not implemented yet; available: {BASELINES}')
+  if name not in BASELINES:
+    raise ValueError(f'unknown baseline {name!r}; expected one of {BASELINES}')
+  if not 0.0 <= stop_prob <= 1.0:
+    raise ValueError(f'random stop probability must lie in [0, 1], got {stop_prob}')
+  return Policy(name, name, stop_prob=stop_prob, source={'baseline': name, 'stop_prob': stop_prob})
+
+
+# ---- loading a run directory -----------------------------------------------------------
+
+def sim_config_for(model_cfg: NaVidConfig | None, preset: str | None, max_steps: int | None) -> SimConfig:
+  """The sim config to evaluate in: `preset` (training.SIM_PRESET key) or, if None, the sim
+  preset whose image size is the model's ('tiny' without a model, for baselines);
+  max_steps overrides the step cap."""
+  size = None if model_cfg is None else model_cfg.vision.image_size
+  if preset is None and size is None:
+    preset = 'tiny'
+  if preset is None:
+    names = [n for n, c in sim_config.PRESETS.items() if c.image_size == size]
+    if not names:
+      raise ValueError(f'no sim preset renders {size} px frames (model vision.image_size); '
+                       f'sim presets: { {n: c.image_size for n, c in sim_config.PRESETS.items()} }')
+    scfg = sim_config.PRESETS[names[0]]
+  else:
+    if preset not in training.SIM_PRESET:
+      raise ValueError(f'unknown preset {preset!r}; expected one of {sorted(training.SIM_PRESET)}')
+    scfg = sim_config.get_sim_config(training.SIM_PRESET[preset])
+  if max_steps is not None:
+    if max_steps < 1:
+      raise ValueError(f'max_steps must be >= 1, got {max_steps}')
+    scfg = dataclasses.replace(scfg, max_steps=int(max_steps))
+  if size is not None and scfg.image_size != size:
+    raise ValueError(f'sim renders {scfg.image_size} px frames but the model expects {size} px '
+                     f'(vision.image_size); pick the --preset the model was trained with')
+  return scfg
+
+
+def resolve_step(run_dir: str, checkpoint: str | int) -> int:
+  """'best' | 'latest' | a step number -> a committed step of run_dir (clear errors)."""
+  path = os.path.abspath(os.fspath(run_dir))
+  ckpts = os.path.join(path, train_state.CKPT_SUBDIR)
+  want = f'{ckpts}/<step>/ written by python -m experiments.train'
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f'run directory {path!r} does not exist; expected a training run '
+                            f'directory holding {want}')
+  try:
+    steps = train_state.all_steps(path)
+  except Exception as e:  # orbax on a garbled directory
+    raise ValueError(f'checkpoints in {ckpts!r} are unreadable ({type(e).__name__}: {str(e)[:300]}); '
+                     f'expected {want}') from e
+  if not steps:
+    raise FileNotFoundError(f'no committed checkpoint in {ckpts!r}; expected {want}')
+  if checkpoint == 'latest':
+    return steps[-1]
+  if checkpoint == 'best':
+    s = train_state.best_step(path)
+    if s is None:
+      raise FileNotFoundError(f'no checkpoint in {ckpts!r} was saved with evaluation metrics, so '
+                              f'there is no best one (steps {steps}); use --checkpoint latest or a step')
+    return s
+  try:
+    s = int(checkpoint)
+  except (TypeError, ValueError):
+    raise ValueError(f"checkpoint {checkpoint!r} invalid; expected 'best', 'latest' or a step "
+                     f'number among {steps}') from None
+  if s not in steps:
+    raise FileNotFoundError(f'no committed checkpoint at step {s} in {ckpts!r}; have steps {steps}')
+  return s
+
+
+def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
+               max_steps: int | None = None, decode: str = 'candidates') -> tuple[Policy, SimConfig]:
+  """(agent Policy, sim config) from a run directory: the checkpoint's params, its saved
+  model config and tokenizer. Missing pieces raise FileNotFoundError, unreadable or
+  mismatched ones ValueError, each naming the path and what was expected."""
+  path = os.path.abspath(os.fspath(run_dir))
+  step = resolve_step(path, checkpoint)
+  where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
+  try:
+    mcfg, tcfg = train_state.load_run_config(path, step)
+    tok = train_state.load_tokenizer(path, step)
+  except FileNotFoundError:
+    raise
+  except Exception as e:
+    raise ValueError(f'{where}: saved config or tokenizer unreadable ({type(e).__name__}: '
+                     f'{str(e)[:300]}); expected the JSON items written by train_state.save') from e
+  scfg = sim_config_for(mcfg, preset, max_steps)
+  try:
+    state, _ = train_state.restore(path, step, train_state.abstract_train_state(mcfg, tcfg))
+  except Exception as e:
+    raise ValueError(f'{where}: state could not be restored ({type(e).__name__}: {str(e)[:300]}); '
+                     f'expected an orbax TrainState of its saved config') from e
+  bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state.params)
+         if not np.all(np.isfinite(x))]
+  if bad:
+    raise ValueError(f'{where}: non-finite parameters in {bad[:4]}; expected finite weights')
+  ag = agent_lib.Agent(mcfg, tok, agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps))
+  src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
+  return Policy(f'navid@{step}', 'agent', ag, jax.device_put(state.params), source=src), scfg
+
+
+# ---- the batched rollout ---------------------------------------------------------------
+
+def _random_prims(keys_B, t, stop_prob: float):
+  """Random baseline primitives i32[B] at step t: STOP w.p. stop_prob, else uniform turn/forward."""
+  k = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys_B)
+  u = jax.vmap(lambda k: jax.random.uniform(k, (2,)))(k)
+  move = 1 + jnp.minimum(jnp.floor(u[:, 1] * 3), 2).astype(jnp.int32)
+  return jnp.where(u[:, 0] < stop_prob, sim_config.STOP, move)
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int):
+  """jit of run(params, scenes_B, episodes_B, agent_state, key, keys_B) -> dict (see `rollout`)."""
+  _, step, observe, expert_setup, expert = pipeline._world_fns(scfg)
+  T = scfg.max_steps
+
+  def run(params, scenes, eps, ast, key, keys_B):
+    state = jax.vmap(lambda s, e: env_lib.reset(s, e, scfg))(scenes, eps)
+    b = eps.start.shape[0]
+    occ, fields = expert_setup(scenes, eps) if kind == 'expert' else (None, None)
+
+    def body(c, t):
+      state, ast, idx = c
+      live = ~state.done
+      queried = invalid = jnp.zeros((b,), bool)
+      act = jnp.full((b,), -1, jnp.int32)
+      frame = None
+      if kind == 'agent':
+        frame = observe(state)
+        ast, prim, info = agent.act_fn(params, ast, frame, jax.random.fold_in(key, t))
+        queried, invalid, act = info.queried, info.invalid, info.action
+      elif kind == 'expert':
+        prim, idx = expert(occ, fields, eps, state.pose, idx)
+      elif kind == 'forward':
+        prim = jnp.full((b,), sim_config.FORWARD, jnp.int32)
+      else:
+        prim = _random_prims(keys_B, t, stop_prob)
+      prim = jnp.where((t >= T - 1) | ~live, sim_config.STOP, prim).astype(jnp.int32)
+      if n_rec == 0:
+        rec = jnp.zeros((0, scfg.image_size, scfg.image_size, 3), jnp.uint8)
+      else:
+        rec = frame[:n_rec] if frame is not None else observe(jax.tree.map(lambda x: x[:n_rec], state))
+      state = step(state, prim)
+      return (state, ast, idx), (prim, live, queried & live, invalid & live, act, rec)
+
+    init = (state, ast, jnp.zeros((b,), jnp.int32))
+    (state, _, _), ys = jax.lax.scan(body, init, jnp.arange(T))
+    sw = lambda x: jnp.swapaxes(x, 0, 1)
+    prims, live, queried, invalid, act, rec = map(sw, ys)
+    metrics = {rkey(r): jax.vmap(lambda st, r=r: env_lib.episode_metrics(st, scfg, r))(state) for r in RADII}
+    return dict(primitives=prims, valid=live, queried=queried, invalid=invalid, actions=act, frames=rec,
+                metrics=metrics, track=state.track, track_len=state.track_len, stopped=state.stopped,
+                path_length=state.path_length, steps=state.t, error=state.error)
+  return jax.jit(run)
+
+
+_COMPILED: dict = {}
+
+
+def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array, keys_B: jax.Array,
+            n_rec: int = 0) -> tuple[dict, float, float]:
+  """One batch of worlds -> (out, compile_s, rollout_s). out (numpy): primitives i32[B,T],
+  valid/queried/invalid bool[B,T], actions i32[B,T] (agent's action index at queries, -1
+  else), frames uint8[n_rec,T,H,W,3] (the first n_rec worlds), metrics {radius: {name: [B]}},
+  track f32[B,T+1,2], track_len/steps i32[B], stopped/error bool[B], path_length f32[B]."""
+  ast = None
+  if policy.kind == 'agent':
+    ag = policy.agent
+    ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts])
+  fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec))
+  args = (policy.params, w.scenes, w.episodes, ast, key, keys_B)
+  ck = (fn, len(w.texts))
+  t0 = time.perf_counter()
+  if ck not in _COMPILED:
+    _COMPILED[ck] = fn.lower(*args).compile()
+  t1 = time.perf_counter()
+  out = jax.block_until_ready(_COMPILED[ck](*args))
+  t2 = time.perf_counter()
+  return jax.device_get(out), t1 - t0, t2 - t1
+
+
+def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, seed: int = 0,
+                   batch_size: int = 64, videos: int = 0) -> dict:
+  """Episodes 0..episodes-1 of `split` in batches of batch_size (the last padded with later
+  episodes, dropped). Returns host data: records (per-episode dicts), metrics {radius:
+  {name: f32[N]}}, worlds (per batch), frames of the first `videos` episodes, timing."""
+  if episodes < 1:
+    raise ValueError(f'episodes must be >= 1, got {episodes}')
+  if batch_size < 1:
+    raise ValueError(f'batch_size must be >= 1, got {batch_size}')
+  bs = min(batch_size, episodes)
+  n_rec = min(videos, bs)
+  ksplit = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 7919), ep_lib.split_id(split))
+  outs, wlist, compile_s, roll_s, batches = [], [], 0.0, 0.0, 0
+  for start in range(0, episodes, bs):
+    idx = list(range(start, start + bs))
+    w = pipeline.worlds(split, idx, scfg, seed)
+    keys_B = jax.vmap(lambda i: jax.random.fold_in(ksplit, i))(jnp.asarray(idx))
+    out, c, r = rollout(policy, w, scfg, jax.random.fold_in(ksplit, 1_000_003 + start), keys_B, n_rec)
+    compile_s, roll_s, batches = compile_s + c, roll_s + r, batches + 1
+    keep = min(bs, episodes - start)
+    outs.append((idx[:keep], w, out, keep))
+    wlist.append(w)
+  frames = outs[0][2]['frames'][:videos]
+  records, per = [], {rkey(r): {} for r in RADII}
+  for idx, w, out, keep in outs:
+    for b in range(keep):
+      records.append(_record(policy, split, idx[b], w, out, b))
+    for r in per:
+      for k, v in out['metrics'][r].items():
+        per[r].setdefault(k, []).append(np.asarray(v)[:keep])
+  per = {r: {k: np.concatenate(v) for k, v in m.items()} for r, m in per.items()}
+  T = scfg.max_steps
+  timing = dict(compile_s=compile_s, rollout_s=roll_s, batches=batches, batch_size=bs,
+                sec_per_batched_step=roll_s / (T * batches), sec_per_episode_step=roll_s / (T * batches * bs))
+  return dict(records=records, metrics=per, outs=outs, frames=frames, timing=timing)
+
+
+def _record(policy: Policy, split: str, index: int, w: pipeline.Worlds, out: dict, b: int) -> dict:
+  """The JSON record of world b of a batch (episodes.jsonl)."""
+  n = int(out['track_len'][b])
+  valid = out['valid'][b]
+  labels = step_labels(policy, out, b)
+  ep = jax.tree.map(lambda x: np.asarray(x)[b], w.episodes)
+  return dict(
+      split=split, index=int(index), episode_id=f'{split}:{index}', instruction=w.texts[b],
+      metrics={r: {k: (bool(v[b]) if k == 'valid' else float(v[b])) for k, v in m.items()}
+               for r, m in out['metrics'].items()},
+      path_length=float(out['path_length'][b]), steps=int(out['steps'][b]),
+      stopped=bool(out['stopped'][b]), error=bool(out['error'][b]), geodesic=float(ep.geodesic),
+      queries=int(out['queried'][b].sum()), invalid_actions=int(out['invalid'][b].sum()),
+      primitives=[int(p) for p in out['primitives'][b][valid]],
+      actions=[labels[t] for t in np.nonzero(out['queried'][b])[0]] if policy.kind == 'agent' else [],
+      track=np.round(out['track'][b][:n], 4).tolist())
+
+
+def step_labels(policy: Policy, out: dict, b: int) -> list[str]:
+  """What the policy did at each valid step of world b: the primitive, and for the agent
+  the language action of the query it belongs to (carried over the queued primitives)."""
+  labels, current = [], ''
+  for t in np.nonzero(out['valid'][b])[0]:
+    prim = PRIMITIVE_NAMES.get(int(out['primitives'][b, t]), '?')
+    if policy.kind == 'agent':
+      if out['queried'][b, t]:
+        a = int(out['actions'][b, t])
+        current = ('INVALID answer (stop)' if out['invalid'][b, t] else
+                   actions.format_action(actions.action_from_index(a, policy.agent.cfg.actions),
+                                         policy.agent.cfg.actions) if a >= 0 else '?')
+      labels.append(f'{current} -> {prim}')
+    else:
+      labels.append(prim)
+  return labels
+
+
+def summarize(policy: Policy, res: dict) -> dict:
+  """Per-split summary: sim.metrics.aggregate at each radius, valid-action share, timing."""
+  from sim import metrics as metrics_lib
+  recs = res['records']
+  queries = sum(r['queries'] for r in recs)
+  invalid = sum(r['invalid_actions'] for r in recs)
+  share = 1.0 if queries == 0 or policy.kind != 'agent' else 1.0 - invalid / queries
+  ok = ~np.asarray([r['error'] for r in recs], bool)   # episodes the sampler could not build
+  return dict(radius={r: metrics_lib.aggregate({k: v[ok] for k, v in m.items()}) for r, m in res['metrics'].items()},
+              sampler_failures=int((~ok).sum()), valid_action_share=share, queries=queries, invalid_actions=invalid,
+              mean_steps=float(np.mean([r['steps'] for r in recs])), **res['timing'])
+
+
+def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS, episodes: int = 8,
+                   seed: int = 0, videos: int = 2, batch_size: int = 64,
+                   log: Callable[[str], None] = print) -> dict:
+  """Evaluate `policy` on each split and write results.json, results.md, episodes.jsonl,
+  media/ and report.html under out_dir. Returns the results dict (as in results.json)."""
+  for s in splits:
+    if s not in SPLITS:
+      raise ValueError(f'unknown evaluation split {s!r}; expected some of {SPLITS}')
+  os.makedirs(out_dir, exist_ok=True)
+  results = dict(policy=policy.name, kind=policy.kind, source=policy.source, seed=seed, episodes=episodes,
+                 max_steps=scfg.max_steps, radii=list(RADII), sim=dataclasses.asdict(scfg),
+                 missing_baselines=list(NOT_IMPLEMENTED), splits={})
+  records, media = [], {}
+  for s in splits:
+    res = evaluate_split(policy, s, episodes, scfg, seed, batch_size, videos)
+    results['splits'][s] = summarize(policy, res)
+    records += res['records']
+    media[s] = write_media(policy, scfg, res, out_dir, videos)
+    a = results['splits'][s]['radius']
+    if results['splits'][s]['sampler_failures']:
+      log(f'warning: {results["splits"][s]["sampler_failures"]} {s} episodes could not be sampled within the '
+          f'step cap (episode.valid False); they are left out of the means (see episodes.jsonl "error")')
+    log(f'{policy.name} {s}: ' + '  '.join(f'r={r} SR {100 * m["success"]:.1f} SPL {100 * m["spl"]:.1f}'
+                                           for r, m in a.items())
+        + f'  ({res["timing"]["rollout_s"]:.1f}s rollout, {res["timing"]["compile_s"]:.1f}s compile)')
+  write_results(out_dir, results, records, media)
+  return results
+
+
+# ---- outputs ---------------------------------------------------------------------------
+
+COLUMNS = (('TL', 'tl', 1), ('NE', 'ne', 1), ('OS', 'oracle_success', 100), ('SR', 'success', 100),
+           ('SPL', 'spl', 100), ('nDTW', 'ndtw', 100), ('SDTW', 'sdtw', 100))
+
+
+def markdown_table(results: dict) -> str:
+  """One markdown table: a row per split and radius (TL, NE in m; the rest in %)."""
+  head = '| split | radius (m) | episodes | ' + ' | '.join(c[0] for c in COLUMNS) + ' | valid actions (%) | s/step |'
+  lines = [f'# {results["policy"]} ({results["kind"]}), seed {results["seed"]}, step cap {results["max_steps"]}',
+           '', head, '|' + ' --- |' * (head.count('|') - 1)]
+  for s, summ in results['splits'].items():
+    for r, a in summ['radius'].items():
+      cells = [f'{a[k] * f:.2f}' if f == 1 else f'{a[k] * f:.1f}' for _, k, f in COLUMNS]
+      lines.append(f'| {s} | {r} | {a["episodes"]} | ' + ' | '.join(cells)
+                   + f' | {100 * summ["valid_action_share"]:.1f} | {summ["sec_per_episode_step"]:.2e} |')
+  lines += ['', 's/step: wall time of the compiled batched rollout / (step cap x episodes), '
+            'compile excluded; valid actions: share of agent answers that parse (greedy decoding; '
+            '100% by construction for candidate scoring and the baselines).',
+            f'Missing baselines: {", ".join(results["missing_baselines"]) or "none"}.']
+  return '\n'.join(lines) + '\n'
+
+
+def _gif(frames_THW3: np.ndarray, instruction: str, labels: list[str], path: str) -> None:
+  """The agent's view upscaled (nearest) to >= 256 px, step and action above it, the
+  instruction below, one GIF frame per step (PIL default font)."""
+  import textwrap
+  from PIL import Image, ImageDraw, ImageFont
+  font = ImageFont.load_default()
+  h = frames_THW3.shape[1]
+  size = h * max(1, -(-256 // h))
+  lines = textwrap.wrap(instruction, width=max(20, size // 6))[:10]
+  top, bottom = 18, 12 * len(lines) + 8
+  imgs = []
+  for t, label in enumerate(labels):
+    canvas = Image.new('RGB', (size, top + size + bottom), (0, 0, 0))
+    canvas.paste(Image.fromarray(frames_THW3[t]).resize((size, size), Image.NEAREST), (0, top))
+    d = ImageDraw.Draw(canvas)
+    d.text((4, 3), f'{t:3d}: {label}', fill=(255, 230, 0), font=font)
+    for i, line in enumerate(lines):
+      d.text((4, top + size + 4 + 12 * i), line, fill=(255, 255, 255), font=font)
+    imgs.append(canvas)
+  imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=150, loop=0)
+
+
+def _map(scene, ep, rec: dict, scfg: SimConfig, path: str, px_per_m: float = 40.0) -> None:
+  """Top-down map (sim.scenes.topdown_image): reference path magenta, agent track cyan,
+  start green, goal red with the 1 m success circle."""
+  from PIL import Image, ImageDraw
+  from sim import scenes as scenes_lib
+  n_wp = int(ep.n_waypoints)
+  ref = np.concatenate([np.asarray(ep.start)[None, :2], np.asarray(ep.waypoints)[:n_wp]], 0)
+  img = Image.fromarray(scenes_lib.topdown_image(scene, scfg, px_per_m, tracks=[ref, np.asarray(rec['track'])]))
+  d = ImageDraw.Draw(img)
+  n = img.size[1]
+  to_px = lambda p: (float(p[0]) * px_per_m, n - float(p[1]) * px_per_m)
+  (sx, sy), (gx, gy) = to_px(ep.start), to_px(ep.goal)
+  d.ellipse([sx - 6, sy - 6, sx + 6, sy + 6], fill=(0, 220, 0))
+  d.ellipse([gx - 6, gy - 6, gx + 6, gy + 6], fill=(230, 0, 0))
+  r = RADII[0] * px_per_m
+  d.ellipse([gx - r, gy - r, gx + r, gy + r], outline=(230, 0, 0), width=1)
+  d.text((4, 4), 'start green, goal red, reference magenta, agent cyan', fill=(255, 255, 255))
+  img.save(path)
+
+
+def write_media(policy: Policy, scfg: SimConfig, res: dict, out_dir: str, videos: int) -> list[dict]:
+  """GIF + map PNG of the first `videos` episodes of a split (they all lie in the first
+  batch) under out_dir/media; returns their entries for the report (relative paths)."""
+  if videos <= 0:
+    return []
+  os.makedirs(os.path.join(out_dir, 'media'), exist_ok=True)
+  _, w, out, keep = res['outs'][0]
+  entries = []
+  for b in range(min(videos, keep, res['frames'].shape[0])):
+    rec = res['records'][b]
+    stem = f'media/{rec["split"]}_{rec["index"]:05d}'
+    labels = step_labels(policy, out, b)
+    _gif(res['frames'][b][:len(labels)], rec['instruction'], labels, os.path.join(out_dir, stem + '.gif'))
+    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[b], tree)
+    _map(pick(w.scenes), pick(w.episodes), rec, scfg, os.path.join(out_dir, stem + '_map.png'))
+    entries.append(dict(episode_id=rec['episode_id'], gif=stem + '.gif', map=stem + '_map.png',
+                        instruction=rec['instruction'], metrics=rec['metrics'], steps=rec['steps']))
+  return entries
+
+
+def _html(results: dict, media: dict) -> str:
+  import html
+  esc = html.escape
+  rows = []
+  for s, summ in results['splits'].items():
+    for r, a in summ['radius'].items():
+      cells = ''.join(f'<td>{a[k] * f:.2f}</td>' if f == 1 else f'<td>{a[k] * f:.1f}</td>' for _, k, f in COLUMNS)
+      rows.append(f'<tr><td>{esc(s)}</td><td>{r}</td><td>{a["episodes"]}</td>{cells}'
+                  f'<td>{100 * summ["valid_action_share"]:.1f}</td><td>{summ["sec_per_episode_step"]:.2e}</td></tr>')
+  head = ''.join(f'<th>{c[0]}</th>' for c in COLUMNS)
+  parts = [f'<!doctype html><html><head><meta charset="utf-8"><title>NaVid-JAX evaluation: {esc(results["policy"])}'
+           '</title><style>body{font-family:sans-serif}td,th{border:1px solid #999;padding:2px 6px}'
+           'table{border-collapse:collapse}.ep{display:inline-block;vertical-align:top;width:560px;margin:8px}'
+           '</style></head><body>', f'<h1>{esc(results["policy"])} ({esc(results["kind"])})</h1>',
+           f'<p>seed {results["seed"]}, {results["episodes"]} episodes per split, step cap {results["max_steps"]}; '
+           f'source {esc(str(results["source"]))}. Files: <a href="results.json">results.json</a>, '
+           '<a href="results.md">results.md</a>, <a href="episodes.jsonl">episodes.jsonl</a>.</p>',
+           f'<table><tr><th>split</th><th>radius (m)</th><th>episodes</th>{head}<th>valid actions (%)</th>'
+           f'<th>s/step</th></tr>{"".join(rows)}</table>']
+  for s, entries in media.items():
+    if entries:
+      parts.append(f'<h2>{esc(s)}</h2>')
+    for e in entries:
+      m = e['metrics'][rkey(RADII[0])]
+      parts.append(f'<div class="ep"><b>{esc(e["episode_id"])}</b>: SR {m["success"]:.0f}, SPL {m["spl"]:.2f}, '
+                   f'NE {m["ne"]:.2f} m, {e["steps"]} steps<br><i>{esc(e["instruction"])}</i><br>'
+                   f'<img src="{e["gif"]}" width="256"> <img src="{e["map"]}" width="280"></div>')
+  return '\n'.join(parts) + '\n</body></html>\n'
+
+
+def write_results(out_dir: str, results: dict, records: list[dict], media: dict) -> None:
+  """results.json, results.md, episodes.jsonl and report.html under out_dir."""
+  import json
+  with open(os.path.join(out_dir, 'results.json'), 'w') as f:
+    json.dump(results, f, indent=1)
+  with open(os.path.join(out_dir, 'results.md'), 'w') as f:
+    f.write(markdown_table(results))
+  with open(os.path.join(out_dir, 'episodes.jsonl'), 'w') as f:
+    for r in records:
+      f.write(json.dumps(r) + '\n')
+  with open(os.path.join(out_dir, 'report.html'), 'w') as f:
+    f.write(_html(results, media))
