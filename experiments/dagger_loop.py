@@ -69,7 +69,7 @@ def collect_round(job: training.Job, dc: DaggerConfig, r: int, ds: data.Dataset,
                             f'--run-dir {job.run_dir})')
   state, _ = restored
   tok = train_state.load_tokenizer(job.run_dir)
-  ag = agent_lib.Agent(job.model, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  ag = training.agent_for(job.model, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   beta = beta_of(dc, r)
   first = job.run.train_episodes + (r - 1) * dc.episodes_per_round
   added = 0

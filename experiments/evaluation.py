@@ -24,9 +24,8 @@ Timing: the rollout is compiled ahead of time (`compile_s`), then run and waited
 worlds; `sec_per_episode_step` = rollout_s / (T x B x batches): the brief's wall / (steps x
 episodes), where steps is the scan length T (finished worlds included) and padded
 rows of a last partial batch count as episodes.
-Episodes the sampler could not build (episode.valid False: the step cap leaves no room
-for the minimum geodesic) run as no-ops, are recorded with error=true and left out of the
-means (`sampler_failures`).
+An episode the env rejects (state.error: an invalid sample) is recorded with error=true
+and left out of the means (`sampler_failures`; pipeline.worlds already skips such samples).
 Determinism: numbers depend only on (policy, split, episodes, seed, sim config, batch
 size); timings are the only fields that differ between runs.
 """
@@ -34,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import os
 import time
 from typing import Any, Callable
@@ -49,6 +49,7 @@ from navid_jax.config import NaVidConfig
 from sim import config as sim_config
 from sim import env as env_lib
 from sim import episodes as ep_lib
+from sim import metrics as metrics_lib
 from sim.config import SimConfig
 
 SPLITS = ('val_seen', 'val_unseen', 'val_unseen_rxr', 'objectnav')
@@ -176,8 +177,8 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
   if bad:
     raise ValueError(f'{where}: non-finite parameters in {bad[:4]}; expected finite weights')
   ag = agent_lib.Agent(mcfg, tok, agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps))
-  src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
-  return Policy(f'navid@{step}', 'agent', ag, jax.device_put(state.params), source=src), scfg
+  return Policy(f'navid@{step}', 'agent', ag, jax.device_put(state.params),
+                source=dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)), scfg
 
 
 # ---- the batched rollout ---------------------------------------------------------------
@@ -265,7 +266,8 @@ def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, s
                    batch_size: int = 64, videos: int = 0) -> dict:
   """Episodes 0..episodes-1 of `split` in batches of batch_size (the last padded with later
   episodes, dropped). Returns host data: records (per-episode dicts), metrics {radius:
-  {name: f32[N]}}, worlds (per batch), frames of the first `videos` episodes, timing."""
+  {name: f32[N]}}, outs [(indices, Worlds, rollout out, rows kept)] per batch, frames
+  uint8[K,T,H,W,3] of the first K = min(videos, batch) episodes, timing."""
   if episodes < 1:
     raise ValueError(f'episodes must be >= 1, got {episodes}')
   if batch_size < 1:
@@ -273,7 +275,7 @@ def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, s
   bs = min(batch_size, episodes)
   n_rec = min(videos, bs)
   ksplit = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 7919), ep_lib.split_id(split))
-  outs, wlist, compile_s, roll_s, batches = [], [], 0.0, 0.0, 0
+  outs, compile_s, roll_s, batches = [], 0.0, 0.0, 0
   for start in range(0, episodes, bs):
     idx = list(range(start, start + bs))
     w = pipeline.worlds(split, idx, scfg, seed)
@@ -282,7 +284,6 @@ def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, s
     compile_s, roll_s, batches = compile_s + c, roll_s + r, batches + 1
     keep = min(bs, episodes - start)
     outs.append((idx[:keep], w, out, keep))
-    wlist.append(w)
   frames = outs[0][2]['frames'][:videos]
   records, per = [], {rkey(r): {} for r in RADII}
   for idx, w, out, keep in outs:
@@ -292,24 +293,21 @@ def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, s
       for k, v in out['metrics'][r].items():
         per[r].setdefault(k, []).append(np.asarray(v)[:keep])
   per = {r: {k: np.concatenate(v) for k, v in m.items()} for r, m in per.items()}
-  T = scfg.max_steps
+  steps = scfg.max_steps * batches
   timing = dict(compile_s=compile_s, rollout_s=roll_s, batches=batches, batch_size=bs,
-                sec_per_batched_step=roll_s / (T * batches), sec_per_episode_step=roll_s / (T * batches * bs))
+                sec_per_batched_step=roll_s / steps, sec_per_episode_step=roll_s / (steps * bs))
   return dict(records=records, metrics=per, outs=outs, frames=frames, timing=timing)
 
 
 def _record(policy: Policy, split: str, index: int, w: pipeline.Worlds, out: dict, b: int) -> dict:
   """The JSON record of world b of a batch (episodes.jsonl)."""
-  n = int(out['track_len'][b])
-  valid = out['valid'][b]
-  labels = step_labels(policy, out, b)
-  ep = jax.tree.map(lambda x: np.asarray(x)[b], w.episodes)
+  n, valid, labels = int(out['track_len'][b]), out['valid'][b], step_labels(policy, out, b)
   return dict(
       split=split, index=int(index), episode_id=f'{split}:{index}', instruction=w.texts[b],
       metrics={r: {k: (bool(v[b]) if k == 'valid' else float(v[b])) for k, v in m.items()}
                for r, m in out['metrics'].items()},
       path_length=float(out['path_length'][b]), steps=int(out['steps'][b]),
-      stopped=bool(out['stopped'][b]), error=bool(out['error'][b]), geodesic=float(ep.geodesic),
+      stopped=bool(out['stopped'][b]), error=bool(out['error'][b]), geodesic=float(w.episodes.geodesic[b]),
       queries=int(out['queried'][b].sum()), invalid_actions=int(out['invalid'][b].sum()),
       primitives=[int(p) for p in out['primitives'][b][valid]],
       actions=[labels[t] for t in np.nonzero(out['queried'][b])[0]] if policy.kind == 'agent' else [],
@@ -336,7 +334,6 @@ def step_labels(policy: Policy, out: dict, b: int) -> list[str]:
 
 def summarize(policy: Policy, res: dict) -> dict:
   """Per-split summary: sim.metrics.aggregate at each radius, valid-action share, timing."""
-  from sim import metrics as metrics_lib
   recs = res['records']
   queries = sum(r['queries'] for r in recs)
   invalid = sum(r['invalid_actions'] for r in recs)
@@ -367,8 +364,8 @@ def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS,
     media[s] = write_media(policy, scfg, res, out_dir, videos)
     a = results['splits'][s]['radius']
     if results['splits'][s]['sampler_failures']:
-      log(f'warning: {results["splits"][s]["sampler_failures"]} {s} episodes could not be sampled within the '
-          f'step cap (episode.valid False); they are left out of the means (see episodes.jsonl "error")')
+      log(f'warning: {results["splits"][s]["sampler_failures"]} {s} episodes were rejected by the env '
+          f'(invalid samples); they are left out of the means (see episodes.jsonl "error")')
     log(f'{policy.name} {s}: ' + '  '.join(f'r={r} SR {100 * m["success"]:.1f} SPL {100 * m["spl"]:.1f}'
                                            for r, m in a.items())
         + f'  ({res["timing"]["rollout_s"]:.1f}s rollout, {res["timing"]["compile_s"]:.1f}s compile)')
@@ -403,7 +400,7 @@ def _gif(frames_THW3: np.ndarray, instruction: str, labels: list[str], path: str
   """The agent's view upscaled (nearest) to >= 256 px, step and action above it, the
   instruction below, one GIF frame per step (PIL default font)."""
   import textwrap
-  from PIL import Image, ImageDraw, ImageFont
+  from PIL import Image, ImageDraw, ImageFont  # pillow only where media are written
   font = ImageFont.load_default()
   h = frames_THW3.shape[1]
   size = h * max(1, -(-256 // h))
@@ -426,8 +423,7 @@ def _map(scene, ep, rec: dict, scfg: SimConfig, path: str, px_per_m: float = 40.
   start green, goal red with the 1 m success circle."""
   from PIL import Image, ImageDraw
   from sim import scenes as scenes_lib
-  n_wp = int(ep.n_waypoints)
-  ref = np.concatenate([np.asarray(ep.start)[None, :2], np.asarray(ep.waypoints)[:n_wp]], 0)
+  ref = np.concatenate([np.asarray(ep.start)[None, :2], np.asarray(ep.waypoints)[:int(ep.n_waypoints)]], 0)
   img = Image.fromarray(scenes_lib.topdown_image(scene, scfg, px_per_m, tracks=[ref, np.asarray(rec['track'])]))
   d = ImageDraw.Draw(img)
   n = img.size[1]
@@ -493,7 +489,6 @@ def _html(results: dict, media: dict) -> str:
 
 def write_results(out_dir: str, results: dict, records: list[dict], media: dict) -> None:
   """results.json, results.md, episodes.jsonl and report.html under out_dir."""
-  import json
   with open(os.path.join(out_dir, 'results.json'), 'w') as f:
     json.dump(results, f, indent=1)
   with open(os.path.join(out_dir, 'results.md'), 'w') as f:

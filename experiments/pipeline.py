@@ -42,11 +42,32 @@ def _make_batch_fn(scfg: SimConfig, seed: int):
   return jax.jit(jax.vmap(lambda s, i: ep_lib.make_episode(s, i, scfg, seed)))
 
 
+@functools.lru_cache(maxsize=None)
+def _valid_raw(split: str, n: int, scfg: SimConfig, seed: int) -> tuple[int, ...]:
+  """The first n raw episode indices of `split` whose sampled episode is valid (the
+  sampler marks an episode invalid when its scene offers no acceptable start/goal)."""
+  out: list[int] = []
+  fn, block = _make_batch_fn(scfg, seed), 64
+  start = 0
+  while len(out) < n:
+    idx = jnp.arange(start, start + block, dtype=jnp.int32)
+    _, eps = fn(jnp.full((block,), ep_lib.split_id(split), jnp.int32), idx)
+    out += [start + i for i in np.nonzero(np.asarray(eps.valid))[0]]
+    start += block
+    if start > 64 * max(n, 16):
+      raise RuntimeError(f'split {split!r}: fewer than {n} valid episodes in the first {start} indices')
+  return tuple(out[:n])
+
+
 def worlds(split: str, indices: Sequence[int], scfg: SimConfig, seed: int = 0, qa: bool = False) -> Worlds:
-  """Episodes `indices` of `split` (deterministic in split, index, seed)."""
+  """Episodes `indices` of `split` (deterministic in split, index, seed). Index i is the
+  i-th valid episode of the split (invalid samples are skipped, deterministically)."""
   if split not in ep_lib.SPLITS:
     raise ValueError(f'unknown split {split!r}; expected one of {ep_lib.SPLITS}')
-  idx = jnp.asarray(np.asarray(indices, np.int32))
+  if len(indices) == 0 or min(indices) < 0:
+    raise ValueError(f'indices must be a non-empty list of ints >= 0, got {list(indices)[:8]}')
+  raw = _valid_raw(split, int(max(indices)) + 1, scfg, seed)
+  idx = jnp.asarray(np.asarray([raw[i] for i in indices], np.int32))
   sid = jnp.full(idx.shape, ep_lib.split_id(split), jnp.int32)
   scenes, eps = _make_batch_fn(scfg, seed)(sid, idx)
   s_np, e_np = jax.device_get((scenes, eps))
@@ -223,3 +244,28 @@ def dagger_branches(tok, tp, cfg: NaVidConfig, instruction: str, roll: dict, b: 
   return ins, [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(roll['labels'][b, t]),
                                                                                   cfg.actions), cfg.actions))
                for t in q]
+
+
+@functools.lru_cache(maxsize=None)
+def _replay_fn(scfg: SimConfig, cfg: NaVidConfig):
+  mx, step, observe, expert_setup, expert = _world_fns(scfg)
+
+  def run(scenes, eps, prims_BT):
+    state = jax.vmap(lambda s, e: env_lib.reset(s, e, scfg))(scenes, eps)
+    occ, fields = expert_setup(scenes, eps)
+
+    def body(c, p):
+      state, idx = c
+      label, _ = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
+      _, idx = expert(occ, fields, eps, state.pose, idx)
+      return (step(state, p), idx), label
+
+    _, labels = jax.lax.scan(body, (state, jnp.zeros(prims_BT.shape[:1], jnp.int32)), prims_BT.T)
+    return labels.T
+  return jax.jit(run)
+
+
+def expert_labels(w: Worlds, primitives_BT: np.ndarray, scfg: SimConfig, cfg: NaVidConfig) -> np.ndarray:
+  """The expert's merged action index at every state along executed primitives [B,T]
+  (replayed from each episode's start): relabelling, and the check of DAgger labels."""
+  return np.asarray(_replay_fn(scfg, cfg)(w.scenes, w.episodes, jnp.asarray(primitives_BT, jnp.int32)))

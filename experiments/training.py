@@ -193,8 +193,22 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> mode
 
 # ---- evaluation ------------------------------------------------------------------------
 
+_AGENTS: dict = {}
+
+
+def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
+  """One Agent per (config, agent config, tokenizer encoding of what the agent uses), so its
+  compiled rollouts are reused across evaluations and resumed runs in one process."""
+  probe = [sequence.NAV_PROMPT, 'USER: ASSISTANT:'] + [
+      actions.format_action(a, cfg.actions) for a in actions.all_actions(cfg.actions)]
+  key = (cfg, agent_cfg, tok.kind, tok.vocab_size, tuple(tuple(tok.encode(t)) for t in probe))
+  if key not in _AGENTS:
+    _AGENTS[key] = agent_lib.Agent(cfg, tok, agent_cfg)
+  return _AGENTS[key]
+
+
 def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> dict:
-  ag = agent_lib.Agent(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   roll = pipeline.rollout_agent(ag, params, w, job.sim, key)
   m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
   return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],

@@ -202,9 +202,13 @@ def _fmt(v: Any) -> str:
 
 
 def main(argv: list[str] | None = None,
-         hooks: Iterable[Callable[[argparse.Namespace], list[Row]]] = ()) -> dict[str, Any]:
+         hooks: Iterable[Callable[[argparse.Namespace], list[Row]]] | None = None) -> dict[str, Any]:
   """CLI entry: prints the table, writes JSON to --out, returns the result dict.
-  `hooks` add rows (e.g. the full NaVid model) from the parsed args."""
+  `hooks` add rows from the parsed args; None (default) = the full-NaVid rows of
+  `bench_navid.navid_rows` (encode_frames, full_step); () = LLM rows only."""
+  if hooks is None:
+    from navid_jax.bench_navid import navid_rows  # imports this module: import here
+    hooks = (navid_rows,)
   on_gpu = jax.devices()[0].platform == 'gpu'
   ap = argparse.ArgumentParser(prog='bench model', description=__doc__.split('\n')[0])
   ap.add_argument('--presets', default='tiny,small,base' if on_gpu else 'tiny',

@@ -102,6 +102,8 @@ def _normalise(shard_id: str, traj: dict, cfg: ActionConfig
     raise ValueError(f'primitives must be int[{n},{t}] like frames, got {list(prims.shape)}')
   prims = np.where(valid, prims[:, :tm], actions.PAD_PRIMITIVE).astype(np.int32)
   if 'action' in traj or 'query' in traj:
+    if not ('action' in traj and 'query' in traj):
+      raise ValueError('give both action and query (or neither: computed by actions.merge_array)')
     act, qry = (np.asarray(traj[k])[:, :tm] for k in ('action', 'query'))
   else:
     act, qry = actions.merge_array(prims, valid, cfg)
@@ -132,7 +134,8 @@ def _normalise(shard_id: str, traj: dict, cfg: ActionConfig
           'split': _as_str_list('split', traj.get('split', 'train'), n)}
   qa = traj.get('qa', [[] for _ in range(n)])
   if len(qa) != n:
-    raise ValueError(f'qa must hold one list of (question, answer) pairs per trajectory ({n}), got {len(qa)}')
+    raise ValueError(f'qa must hold one list of (question, answer) pairs per trajectory ({n}), '
+                     f'got {len(qa)}')
   text['qa'] = [[[str(q), str(a)] for q, a in pairs] for pairs in qa]
   known = set(arrays) | set(text) | {'instr_len'}
   for k, v in traj.items():
@@ -205,13 +208,15 @@ class Dataset:
     """Commit one shard (fields in the module docstring). Returns False, writing nothing,
     if `shard_id` is committed already. Atomic: visible whole or not at all."""
     if not isinstance(shard_id, str) or not _ID_RE.fullmatch(shard_id):
-      raise ValueError(f'shard_id {shard_id!r} invalid; expected [A-Za-z0-9][A-Za-z0-9_.=-]*, <= 200 chars')
+      raise ValueError(f'shard_id {shard_id!r} invalid; expected [A-Za-z0-9][A-Za-z0-9_.=-]*, '
+                       f'<= 200 chars')
     if shard_id in self._ids:
       return False
     arrays, text = _normalise(shard_id, trajectories, self.action_cfg)
     fshape = list(arrays['frames'].shape[2:])
     if self._index['frame_shape'] not in (None, fshape):
-      raise ValueError(f'shard {shard_id!r} frames are {fshape}, dataset has {self._index["frame_shape"]}')
+      raise ValueError(f'shard {shard_id!r} frames are {fshape}, '
+                       f'dataset has {self._index["frame_shape"]}')
     shards_dir = os.path.join(self.root, 'shards')
     tmp = tempfile.mkdtemp(prefix=f'.tmp-{shard_id}-', dir=shards_dir)
     try:

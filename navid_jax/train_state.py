@@ -6,7 +6,10 @@ opt_state, rng uint32[2] (raw key data; per-step keys are `step_key(state)` =
 fold_in(rng, step), so resuming never needs a mutated key).
 
 Run directory layout:
-  run_dir/checkpoints/<step>/{state, extra, config, tokenizer, metrics, ...}  (orbax)
+  run_dir/checkpoints/<step>/{state, extra, config, tokenizer, metrics}  (orbax items)
+  run_dir/tokenizer.json      written by `open_checkpoints` when given a Tokenizer
+state: the TrainState arrays; extra: the loop's JSON (data position, ...); config:
+{'model', 'train'} as `config_to_dict`; tokenizer: the tokenizer's JSON file, verbatim.
 Orbax writes each step into `<step>.orbax-checkpoint-tmp-*` and renames it only when
 complete, so a save killed midway is never listed; the next manager opened on the
 directory deletes the leftover. Kept: the newest `keep` steps plus the step with the
@@ -15,9 +18,11 @@ best `metrics[best_metric]` (SPL) among those saved with metrics.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
+import tempfile
 import typing
 from typing import Any, NamedTuple
 
@@ -56,7 +61,8 @@ class TrainConfig:
   def __post_init__(self):
     checks = [('lr', self.lr > 0, '> 0'), ('warmup_steps', self.warmup_steps >= 0, '>= 0'),
               ('total_steps', self.total_steps >= 1, '>= 1'),
-              ('warmup_steps', self.warmup_steps <= self.total_steps, f'<= total_steps {self.total_steps}'),
+              ('warmup_steps', self.warmup_steps <= self.total_steps,
+               f'<= total_steps {self.total_steps}'),
               ('end_lr_frac', 0 <= self.end_lr_frac <= 1, 'in [0, 1]'),
               ('weight_decay', self.weight_decay >= 0, '>= 0'), ('b1', 0 <= self.b1 < 1, 'in [0, 1)'),
               ('b2', 0 <= self.b2 < 1, 'in [0, 1)'), ('grad_clip', self.grad_clip >= 0, '>= 0'),
@@ -174,7 +180,13 @@ class TrainState(NamedTuple):
 
 
 def init_train_state(key: jax.Array, model_cfg: NaVidConfig, tcfg: TrainConfig) -> TrainState:
-  """Fresh state at step 0: random params from `key`, the rng from a split of it."""
+  """Fresh state at step 0: random params from `key`, the rng from a split of it.
+  Jitted: one compile instead of hundreds of eager initialiser ops."""
+  return _init_train_state(key, model_cfg, tcfg)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _init_train_state(key: jax.Array, model_cfg: NaVidConfig, tcfg: TrainConfig) -> TrainState:
   kp, kr = jax.random.split(key)
   params = model.init_params(kp, model_cfg)
   opt_state = make_optimizer(tcfg, params).init(params)
@@ -183,7 +195,7 @@ def init_train_state(key: jax.Array, model_cfg: NaVidConfig, tcfg: TrainConfig) 
 
 def abstract_train_state(model_cfg: NaVidConfig, tcfg: TrainConfig) -> TrainState:
   """ShapeDtypeStructs of `init_train_state` (no sharding: restores as numpy)."""
-  return jax.eval_shape(lambda k: init_train_state(k, model_cfg, tcfg), jax.random.key(0))
+  return jax.eval_shape(lambda k: _init_train_state(k, model_cfg, tcfg), jax.random.key(0))
 
 
 def step_key(state: TrainState) -> jax.Array:
@@ -296,7 +308,9 @@ def _reader(run_dir: str | os.PathLike) -> ocp.CheckpointManager | None:
   d = _ckpt_dir(run_dir)
   if not os.path.isdir(d):
     return None
-  return ocp.CheckpointManager(d, options=ocp.CheckpointManagerOptions(read_only=True))
+  opts = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False,
+                                      enable_async_checkpointing=False)
+  return ocp.CheckpointManager(d, options=opts)
 
 
 def _restore_args(leaf: Any) -> ocp.RestoreArgs:
@@ -328,20 +342,28 @@ def restore(run_dir: str | os.PathLike, step: int, template: TrainState) -> tupl
   """State and extra of a committed step. `template`: a TrainState of jax.Arrays or
   ShapeDtypeStructs; leaves with a sharding restore as jax.Arrays with it (any device
   count), leaves without (e.g. `abstract_train_state`) as numpy arrays."""
-  mgr = _reader(run_dir)
+  return _restore(_reader(run_dir), run_dir, step, template)
+
+
+def _restore(mgr, run_dir, step: int, template: TrainState) -> tuple[TrainState, dict]:
   if mgr is None or step not in mgr.all_steps():
     raise FileNotFoundError(f'no committed checkpoint at step {step} in {_ckpt_dir(run_dir)!r}; '
                             f'have {all_steps(run_dir)}')
   item = template._asdict()
   args = ocp.args.PyTreeRestore(item=item, restore_args=jax.tree.map(_restore_args, item))
-  out = mgr.restore(step, args=ocp.args.Composite(state=args, extra=ocp.args.JsonRestore()))
+  try:
+    out = mgr.restore(step, args=ocp.args.Composite(state=args, extra=ocp.args.JsonRestore()))
+  except (ValueError, KeyError, TypeError) as e:
+    raise ValueError(f'checkpoint step {step} of {run_dir!s} does not fit the template state '
+                     f'(saved with other configs? see load_run_config): {str(e)[:500]}') from e
   return TrainState(**out['state']), dict(out['extra'])
 
 
 def restore_latest(run_dir: str | os.PathLike, template: TrainState) -> tuple[TrainState, dict] | None:
   """(state, extra) of the newest committed step, or None for a fresh run directory."""
-  steps = all_steps(run_dir)
-  return restore(run_dir, steps[-1], template) if steps else None
+  mgr = _reader(run_dir)
+  step = None if mgr is None else mgr.latest_step()
+  return None if step is None else _restore(mgr, run_dir, step, template)
 
 
 def restore_best(run_dir: str | os.PathLike, template: TrainState,
@@ -357,7 +379,17 @@ def _json_item(run_dir: str | os.PathLike, name: str, step: int | None) -> dict:
   if not steps:
     raise FileNotFoundError(f'no committed checkpoint in {_ckpt_dir(run_dir)!r}')
   step = steps[-1] if step is None else step
+  if step not in steps or not os.path.isdir(os.path.join(_ckpt_dir(run_dir), str(step), name)):
+    raise FileNotFoundError(f'no {name!r} saved with step {step} in {_ckpt_dir(run_dir)!r} '
+                            f'(committed steps {steps})')
   return mgr.restore(step, args=ocp.args.Composite(**{name: ocp.args.JsonRestore()}))[name]
+
+
+def raise_if_non_finite(metrics: dict, step: int) -> None:
+  """The loop's fail-fast check on `train_step` metrics (syncs with the device)."""
+  if not bool(metrics['finite']):
+    raise FloatingPointError(f'non-finite loss {float(metrics["loss"])} or grad norm '
+                             f'{float(metrics["grad_norm"])} at step {step}; the state was not updated')
 
 
 def load_run_config(run_dir: str | os.PathLike, step: int | None = None
@@ -369,8 +401,7 @@ def load_run_config(run_dir: str | os.PathLike, step: int | None = None
 
 def load_tokenizer(run_dir: str | os.PathLike, step: int | None = None):
   """The Tokenizer saved with `step` (default: newest)."""
-  from navid_jax.tokenizer import Tokenizer  # heavy deps only when needed
-  import tempfile
+  from navid_jax.tokenizer import Tokenizer  # tokenizers / sentencepiece only when needed
   blob = _json_item(run_dir, 'tokenizer', step)
   with tempfile.TemporaryDirectory() as tmp:
     path = os.path.join(tmp, 'tokenizer.json')

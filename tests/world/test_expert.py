@@ -81,7 +81,7 @@ def rollouts():
 
   def one(scene, ep, noise, n_noise):
     occ = geodesic.occupancy_grid(scene, CFG)
-    fields = expert.waypoint_fields(occ, ep.waypoints, CFG)
+    fields = expert.waypoint_fields(occ, ep.waypoints, CFG, geodesic.reach_grid(scene, CFG))
     move = lambda p, a: env.move(scene, p, a, CFG, mx)
     def learner(p, ta):
       t, a = ta

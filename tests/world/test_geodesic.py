@@ -126,13 +126,31 @@ def test_trace_path_descends_to_target(occs):
   target = jnp.array([S * 0.8, S * 0.3])
   field = geodesic.distance_field(occ, target, CFG)
   start = jnp.array([S * 0.2, S * 0.8])
-  path, n = geodesic.trace_path(field, start, CFG, 4 * CFG.grid_cells)
+  path, n = jax.jit(lambda f, s: geodesic.trace_path(f, s, CFG, 4 * CFG.grid_cells))(field, start)
   path, n = np.asarray(path), int(n)
   assert np.linalg.norm(path[n - 1] - np.asarray(target)) < 2 * CFG.grid_res
-  vals = np.asarray(jax.vmap(lambda p: geodesic.distance_at(field, p, CFG))(jnp.asarray(path[:n])))
+  vals = np.asarray(jax.jit(jax.vmap(lambda p: geodesic.distance_at(field, p, CFG)))(jnp.asarray(path[:n])))
   assert np.all(np.diff(vals) < 0)
   length = np.sum(np.linalg.norm(np.diff(path[:n], axis=0), axis=1))
   np.testing.assert_allclose(length, vals[0] - vals[-1], rtol=1e-4)
   # The path crosses the interior wall only through the door gap.
   cross = np.nonzero(np.diff(np.sign(path[:n, 0] - S / 2)))[0]
   assert len(cross) == 1 and abs(path[cross[0], 1] - S / 2) < CFG.door_width / 2
+
+
+def test_reach_extension_keeps_free_values_and_walls(scenes, occs):
+  sc, occ = scenes[0], jnp.asarray(occs[0])
+  S = CFG.apartment_size
+  target = jnp.array([S * 0.8, S * 0.3])
+  reach = geodesic.reach_grid(sc, CFG)
+  f = jax.jit(lambda o, t, r: geodesic.distance_field(o, t, CFG, reach_YX=r))
+  base = np.asarray(geodesic.distance_field(occ, target, CFG))
+  ext = np.asarray(f(occ, target, reach))
+  free = ~np.asarray(occ)
+  np.testing.assert_array_equal(ext[free], base[free])                 # free cells unchanged
+  soft = np.asarray(reach) & ~free
+  assert np.isfinite(ext[soft]).mean() > 0.99                          # the margin band is filled
+  assert np.all(np.isinf(ext[~np.asarray(reach)]))                    # the cores stay blocked
+  # No leak through the interior wall: just left of it is still the long way round.
+  iy, ix_l, ix_r = int(1.0 / CFG.grid_res), int((S / 2 - 0.22) / CFG.grid_res), int((S / 2 + 0.22) / CFG.grid_res)
+  assert ext[iy, ix_l] > ext[iy, ix_r] + 2.0

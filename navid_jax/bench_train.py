@@ -1,0 +1,437 @@
+"""Training throughput benchmark: packed trajectories vs per-sample sequences, with MFU.
+
+`python -m experiments.bench train [flags]` calls `main(argv)`.
+
+Axis legend: B batch rows, F frames, T sequence tokens, D width, L layers, V vocab,
+Q query steps of a trajectory.
+
+Synthetic data (no simulator): a byte-level BPE trained on a few hundred synthetic
+instructions, the NaVid prompt and every action sentence (vocab = the preset's LLM vocab,
+capped at VOCAB_CAP); per trajectory `--instr-len` random instruction ids, `--queries` query
+steps spread evenly over `--traj-len` steps (the last at the last frame; 25 of 64 = one
+query every ~2.5 steps, as merged expert actions give), a random action answer per query
+(`actions.answer_ids`), random uint8 frames.
+
+Modes, same model, same `train_state.jit_train_step` (AdamW, clipping), same state:
+  packed      B rows, each one `pack_trajectory` of a whole trajectory (all Q branches),
+              frames [B, traj_len]: Q samples per row.
+  per_sample  `--sample-batch` rows, each one `build_step` sequence (one query step, its
+              whole history laid out again), one sample per row. Query steps are split into
+              `--buckets` groups by t; a bucket's batch is padded to its longest step and
+              carries frames 0..max t of the bucket (a length-bucketed loader, one compile
+              per bucket). Its samples/s is that of a pass over every query step of the
+              trajectories: samples / sum over buckets of (bucket samples / rows * step time).
+Sequences are padded to a multiple of `--pad-multiple`. Batches are built once on the
+host and reused; timing covers the jitted step only (`bench_model.time_fn`).
+
+Model FLOPs per step (what is counted), x6 = forward + backward of weight matmuls:
+  LLM        6 * (LLM params - input embedding table; lm_head included, it runs on all T)
+             * B * T (padded T, as computed)
+  LLM attn   12 * L * B * T^2 * D: QK^T and PV (2 T^2 D each, forward) x3, over the dense
+             [T, T] mask as computed; `mfu_useful_pct` counts only the allowed pairs
+             (mask density of row 0) instead
+  vision     per frame: 6 * (ViT params - position/class embeddings) * (patches + 1)
+             + 12 * Lv * (patches + 1)^2 * Dv; Q-Former 6 * (params - embeddings)
+             * (queries + max_instruction_len); projector 6 * params * pooled tokens
+             (Q-Former cross-attention K/V over patches and its attention scores omitted)
+             + context token 6 * params * patches
+MFU = model FLOPs / median step time / the card's matmul rate in the compute dtype (bf16
+on a GPU), measured in the same run on an N^3 jnp.matmul (`--peak-n`, 8192 on a GPU; its
+fastest call). The summary's `flop_ratio` (per-sample / packed model FLOPs per sample) is
+the speedup packing gives at equal MFU: the branches' prompts are not shared, so it grows
+with the history (traj_len * Nh, ViT per frame) against the branch (prompt, Nc) length.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import traceback
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navid_jax import actions, model, sequence, train_state
+from navid_jax.bench_model import time_fn
+from navid_jax.config import PRESETS, SPECIAL_TOKENS, NaVidConfig, override
+
+Row = dict[str, Any]
+VOCAB_CAP = 4096
+_WORDS = dict(
+    verb=['walk', 'go', 'head', 'move', 'continue', 'proceed'],
+    dir=['left', 'right', 'straight', 'around'],
+    thing=['sofa', 'table', 'door', 'fridge', 'bed', 'plant', 'stairs', 'window', 'chair', 'sink'],
+    colour=['red', 'blue', 'green', 'wooden', 'white', 'black', 'small', 'large'],
+    room=['kitchen', 'hallway', 'bedroom', 'bathroom', 'living room', 'office', 'dining room'])
+
+
+def synthetic_sentences(n: int, seed: int = 0) -> list[str]:
+  """`n` random R2R-like instructions from a small word list (deterministic per seed)."""
+  rng = np.random.default_rng(seed)
+  pick = lambda k: _WORDS[k][rng.integers(len(_WORDS[k]))]
+  out = []
+  for _ in range(n):
+    parts = [f'{pick("verb")} past the {pick("colour")} {pick("thing")}',
+             f'turn {pick("dir")} into the {pick("room")}',
+             f'stop next to the {pick("colour")} {pick("thing")}']
+    if rng.random() < 0.5:
+      parts[0], parts[1] = parts[1], parts[0]
+    out.append(', then '.join(parts[:int(rng.integers(2, 4))]).capitalize() + '.')
+  return out
+
+
+@functools.lru_cache(maxsize=None)
+def synthetic_tokenizer(vocab_size: int, seed: int = 0):
+  """BPE of at most min(vocab_size, VOCAB_CAP) ids trained on 400 synthetic sentences,
+  the prompts and the action sentences."""
+  from navid_jax.tokenizer import train_bpe
+  if vocab_size < 267:
+    raise ValueError(f'vocab_size {vocab_size} too small for a byte-level BPE (needs >= 267)')
+  texts = (synthetic_sentences(400, seed) + [sequence.NAV_PROMPT, sequence.REASON_PROMPT,
+                                             'USER: ASSISTANT:'] * 20
+           + [actions.format_action(a) for a in actions.all_actions()] * 10)
+  return train_bpe(texts, min(vocab_size, VOCAB_CAP))
+
+
+def query_steps(traj_len: int, queries: int) -> list[int]:
+  """`queries` distinct steps spread evenly over 0..traj_len-1, first and last included."""
+  if traj_len < 1:
+    raise ValueError(f'traj_len must be >= 1, got {traj_len}')
+  if not 1 <= queries <= traj_len:
+    raise ValueError(f'queries must be in [1, traj_len={traj_len}], got {queries}')
+  return sorted({int(round(x)) for x in np.linspace(0, traj_len - 1, queries)})
+
+
+def synthetic_trajectories(tok, cfg: NaVidConfig, n: int, traj_len: int, queries: int,
+                           instr_len: int, seed: int = 0) -> list[dict]:
+  """`n` trajectories {instr: ids, steps: [t], answers: [answer ids]} with random
+  instruction ids (no special ids) and random action answers."""
+  if not 1 <= instr_len <= cfg.max_instruction_len:
+    raise ValueError(f'instr_len must be in [1, max_instruction_len={cfg.max_instruction_len}], '
+                     f'got {instr_len}')
+  rng = np.random.default_rng(seed)
+  acts = actions.all_actions(cfg.actions)
+  steps = query_steps(traj_len, queries)
+  out = []
+  for _ in range(n):
+    ins = rng.integers(len(SPECIAL_TOKENS), tok.vocab_size, instr_len).tolist()
+    ans = [actions.answer_ids(tok, acts[rng.integers(len(acts))], cfg.actions) for _ in steps]
+    out.append(dict(instr=ins, steps=steps, answers=ans))
+  return out
+
+
+def _round_up(n: int, m: int) -> int:
+  return -(-n // m) * m
+
+
+def _instr(cfg: NaVidConfig, rows: list[list[int]]) -> tuple[jax.Array, jax.Array]:
+  ids = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
+  msk = np.zeros_like(ids, bool)
+  for b, r in enumerate(rows):
+    ids[b, :len(r)], msk[b, :len(r)] = r, True
+  return jnp.asarray(ids), jnp.asarray(msk)
+
+
+def _frames(key: jax.Array, cfg: NaVidConfig, b: int, f: int) -> jax.Array:
+  s = cfg.vision.image_size
+  return jax.random.randint(key, (b, f, s, s, 3), 0, 256, jnp.int32).astype(jnp.uint8)
+
+
+def _batch(cfg, metas, instr_rows, key, n_frames) -> model.Batch:
+  meta = jax.tree_util.tree_map(jnp.asarray, sequence.stack(metas))
+  ids, msk = _instr(cfg, instr_rows)
+  return model.Batch(meta, _frames(key, cfg, len(metas), n_frames), ids, msk)
+
+
+def packed_batch(tp, cfg, trajs: list[dict], key, pad_multiple: int) -> tuple[model.Batch, Row]:
+  """One `pack_trajectory` per trajectory (all its branches); returns (batch, stats)."""
+  brs = [[(t, tp.nav_prompt(tr['instr']), a) for t, a in zip(tr['steps'], tr['answers'])]
+         for tr in trajs]
+  real = [sequence.packed_length(tp, [(t, len(p), len(a)) for t, p, a in br]) for br in brs]
+  length = _round_up(max(real), pad_multiple)
+  metas = [sequence.pack_trajectory(tp, br, length) for br in brs]
+  n_frames = max(tr['steps'][-1] for tr in trajs) + 1
+  stats = dict(seq_len=length, real_tokens=int(sum(real)), frames=n_frames,
+               samples_per_step=int(sum(len(br) for br in brs)))
+  return _batch(cfg, metas, [tr['instr'] for tr in trajs], key, n_frames), stats
+
+
+def per_sample_batch(tp, cfg, samples: list[tuple[dict, int]], key,
+                     pad_multiple: int) -> tuple[model.Batch, Row]:
+  """One `build_step` sequence per (trajectory, query index); frames 0..max t of the rows."""
+  items = [(tr, tr['steps'][q], tr['answers'][q]) for tr, q in samples]
+  metas0 = [sequence.build_step(tp, t, tp.nav_prompt(tr['instr']), a) for tr, t, a in items]
+  real = [int(m.ids.shape[0]) for m in metas0]
+  length = _round_up(max(real), pad_multiple)
+  metas = [sequence.build_step(tp, t, tp.nav_prompt(tr['instr']), a, length) for tr, t, a in items]
+  n_frames = max(t for _, t, _ in items) + 1
+  stats = dict(seq_len=length, real_tokens=int(sum(real)), frames=n_frames,
+               samples_per_step=len(items), t_min=min(t for _, t, _ in items),
+               t_max=n_frames - 1)
+  return _batch(cfg, metas, [tr['instr'] for tr, _, _ in items], key, n_frames), stats
+
+
+# ---- FLOPs and the card's rate -----------------------------------------------------------
+
+def _count(tree: Any, skip: tuple[str, ...] = ()) -> int:
+  leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+  return int(sum(np.prod(x.shape) for p, x in leaves
+                 if not any(s in jax.tree_util.keystr(p) for s in skip)))
+
+
+def flop_counts(params: model.Params) -> dict[str, int]:
+  """Matmul parameter counts per part (the embeddings the FLOP model leaves out removed)."""
+  out = dict(llm=_count(params['llm'], ('embed_tokens',)),
+             vision=_count(params['vision'], ('position_embedding', 'class_embedding')),
+             projector=_count(params['projector']))
+  out['qformer'] = _count(params.get('qformer', {}), ('word_embeddings', 'position_embeddings',
+                                                      'query_tokens'))
+  out['context'] = _count(params.get('context', {}))
+  return out
+
+
+def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames: int,
+               mask_density: float = 1.0) -> dict[str, float]:
+  """Model FLOPs of one training step (forward + backward) by part; see the module doc."""
+  c, v = cfg.llm, cfg.vision
+  tv = v.num_patches + 1
+  llm = 6.0 * counts['llm'] * b * t
+  attn = 12.0 * c.depth * b * t * t * c.width
+  per_frame = (6.0 * counts['vision'] * tv + 12.0 * v.depth * tv * tv * v.width
+               + 6.0 * counts['projector'] * (cfg.history_grid ** 2 + cfg.current_grid ** 2))
+  if cfg.use_context_token:
+    per_frame += 6.0 * counts['qformer'] * (cfg.qformer.num_queries + cfg.max_instruction_len)
+    per_frame += 6.0 * counts['context'] * v.num_patches
+  vision = per_frame * b * frames
+  return dict(llm=llm, attn=attn, vision=vision, total=llm + attn + vision,
+              useful=llm + attn * mask_density + vision)
+
+
+def matmul_rate(n: int, dtype: Any, iters: int = 10, warmup: int = 2) -> dict[str, float]:
+  """Measured FLOP/s of an n^3 jnp.matmul in `dtype` on the default device."""
+  ka, kb = jax.random.split(jax.random.key(1))
+  a = jax.random.normal(ka, (n, n), jnp.float32).astype(dtype)
+  bm = jax.random.normal(kb, (n, n), jnp.float32).astype(dtype)
+  f = jax.jit(jnp.matmul)
+  tm = time_fn(lambda: f(a, bm), iters, warmup, jax.block_until_ready)
+  return dict(n=n, dtype=str(jnp.dtype(dtype)), ms_min=tm['ms_min'], ms_median=tm['ms_median'],
+              flops_per_s=2.0 * n ** 3 / (tm['ms_min'] * 1e-3))
+
+
+def mask_density(meta: sequence.TokenMeta, capacity: int) -> float:
+  """Fraction of the dense [T, T] pairs of row 0 that the mask allows."""
+  row = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], meta)
+  return float(jnp.mean(sequence.attention_mask(row, row, capacity)))
+
+
+# ---- timing -----------------------------------------------------------------------------
+
+def time_steps(step, state, batch, iters: int, warmup: int):
+  """time_fn over the donated train step; returns (timing, state, last metrics)."""
+  box = {'state': state, 'metrics': None}
+
+  def run():
+    box['state'], box['metrics'] = step(box['state'], batch)
+    return box['metrics']
+
+  tm = time_fn(run, iters, warmup, jax.block_until_ready)
+  return tm, box['state'], box['metrics']
+
+
+def _row(base: Row, stats: Row, tm: dict, fl: dict, peak: float, metrics: dict) -> Row:
+  s = tm['ms_median'] * 1e-3
+  return dict(base, **stats, **tm, step_ms=tm['ms_median'],
+              samples_per_s=stats['samples_per_step'] / s,
+              tokens_per_s=base['batch'] * stats['seq_len'] / s,
+              real_tokens_per_s=stats['real_tokens'] / s,
+              tflop_per_step=fl['total'] / 1e12, gflop_per_sample=fl['total'] / stats['samples_per_step'] / 1e9,
+              attn_flop_share=fl['attn'] / fl['total'],
+              mfu_pct=100 * fl['total'] / s / peak, mfu_useful_pct=100 * fl['useful'] / s / peak,
+              loss=float(metrics['loss']), flops=fl)
+
+
+def _error_row(base: Row, e: BaseException) -> Row:
+  return dict(base, error=f'{type(e).__name__}: {e}'[:2000], trace=traceback.format_exc(limit=6)[-3000:])
+
+
+def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: float) -> list[Row]:
+  """Packed and per-sample rows of one config; each failing config (OOM, ...) becomes a
+  row with `error` and the others go on."""
+  dev = jax.devices()[0]
+  tok = synthetic_tokenizer(cfg.llm.vocab_size, args.seed)
+  tp = sequence.Template.build(tok, cfg)
+  instr_len = min(args.instr_len, cfg.max_instruction_len)
+  trajs = synthetic_trajectories(tok, cfg, max(args.batch, args.sample_batch), args.traj_len,
+                                 args.queries, instr_len, args.seed)
+  key = jax.random.key(args.seed)
+  common = dict(preset=name, device=dev.device_kind, dtype=cfg.dtype, remat=cfg.remat)
+  tcfg = train_state.get_train_config(name if name in train_state.TRAIN_PRESETS else 'tiny')
+  fresh = lambda: train_state.init_train_state(key, cfg, tcfg)
+  try:
+    state = fresh()
+    step = train_state.jit_train_step(cfg, tcfg)
+    counts = flop_counts(state.params)
+    common['params'] = model.num_params(state.params)
+  except Exception as e:  # noqa: BLE001
+    return [_error_row(dict(common, mode='init'), e)]
+  rows: list[Row] = []
+  base = dict(common, mode='packed', batch=args.batch, bucket='all')
+  try:
+    batch, stats = packed_batch(tp, cfg, trajs[:args.batch], jax.random.fold_in(key, 1), args.pad_multiple)
+    dens = mask_density(batch.meta, cfg.history_capacity)
+    tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
+    fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens)
+    rows.append(_row(base, dict(stats, mask_density=dens), tm, fl, peak, met))
+    del batch
+  except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
+    rows.append(_error_row(base, e))
+    try:
+      state = fresh()  # a failed step may have consumed the donated state
+    except Exception as e2:  # noqa: BLE001
+      return rows + [_error_row(dict(common, mode='init'), e2)]
+  nq = len(trajs[0]['steps'])
+  groups = [g for g in np.array_split(np.arange(nq), min(args.buckets, nq)) if len(g)]
+  parts = []
+  for k, g in enumerate(groups):
+    base = dict(common, mode='per_sample', batch=args.sample_batch,
+                bucket=f'{k}: t {trajs[0]["steps"][g[0]]}..{trajs[0]["steps"][g[-1]]}')
+    samples = [(trajs[(r // len(g)) % len(trajs)], int(g[r % len(g)])) for r in range(args.sample_batch)]
+    try:
+      batch, stats = per_sample_batch(tp, cfg, samples, jax.random.fold_in(key, 2 + k), args.pad_multiple)
+      dens = mask_density(batch.meta, cfg.history_capacity)
+      tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
+      fl = step_flops(cfg, counts, args.sample_batch, stats['seq_len'], stats['frames'], dens)
+      rows.append(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met))
+      parts.append((len(g), tm['ms_median'] * 1e-3, fl, rows[-1]))
+      del batch
+    except Exception as e:  # noqa: BLE001
+      rows.append(_error_row(base, e))
+      parts = None  # no pass figure without every bucket
+      break
+  if parts:  # a pass over every query step: bucket k runs n_k / rows steps per trajectory
+    sb = args.sample_batch
+    t_all = sum(n * s / sb for n, s, _, _ in parts)
+    fl_all = sum(n * f['total'] / sb for n, _, f, _ in parts)
+    us_all = sum(n * f['useful'] / sb for n, _, f, _ in parts)
+    tok_all = sum(n * r['seq_len'] for n, _, _, r in parts)
+    real_all = sum(n * r['real_tokens'] / sb for n, _, _, r in parts)
+    rows.append(dict(common, mode='per_sample', batch=sb, bucket='all (pass)', samples_per_step=sb,
+                     step_ms=1e3 * t_all * sb / nq, samples_per_s=nq / t_all,
+                     tokens_per_s=tok_all / t_all, real_tokens_per_s=real_all / t_all,
+                     tflop_per_step=fl_all * sb / nq / 1e12, gflop_per_sample=fl_all / nq / 1e9,
+                     mfu_pct=100 * fl_all / t_all / peak,
+                     mfu_useful_pct=100 * us_all / t_all / peak))
+  del state
+  return rows
+
+
+def summarize(rows: list[Row]) -> dict[str, Any]:
+  """Per preset: packed / per-sample samples/s and packed MFU, with the issue's goals."""
+  out = {}
+  for name in dict.fromkeys(r['preset'] for r in rows):
+    pk = next((r for r in rows if r['preset'] == name and r['mode'] == 'packed' and 'error' not in r), None)
+    ps = next((r for r in rows if r['preset'] == name and r.get('bucket') == 'all (pass)'), None)
+    s = dict(packed_samples_per_s=pk and pk['samples_per_s'], per_sample_samples_per_s=ps and ps['samples_per_s'],
+             packed_mfu_pct=pk and pk['mfu_pct'], per_sample_mfu_pct=ps and ps['mfu_pct'])
+    s['speedup'] = (pk['samples_per_s'] / ps['samples_per_s']) if pk and ps else None
+    # The speedup packing would give at equal MFU: model FLOPs per sample, per-sample / packed.
+    s['flop_ratio'] = (ps['gflop_per_sample'] / pk['gflop_per_sample']) if pk and ps else None
+    s['goal_speedup_5x'] = None if s['speedup'] is None else bool(s['speedup'] >= 5)
+    if name == 'base':
+      s['goal_mfu_40'] = None if pk is None else bool(pk['mfu_pct'] >= 40)
+    out[name] = s
+  return out
+
+
+def _cell(v: Any) -> str:
+  if isinstance(v, float):
+    return f'{v:,.0f}' if abs(v) >= 1000 else f'{v:.3g}'
+  return str(v)
+
+
+COLUMNS = ['preset', 'mode', 'bucket', 'batch', 'samples_per_step', 'seq_len', 'frames', 'step_ms',
+           'samples_per_s', 'tokens_per_s', 'tflop_per_step', 'mfu_pct', 'mfu_useful_pct', 'error']
+
+
+def table(rows: list[Row]) -> str:
+  """bench_model.format_table's layout (and number format) with this benchmark's columns."""
+  shown = [{c: (r[c] if c != 'error' else r[c][:60]) for c in COLUMNS if c in r} for r in rows]
+  cells = [[_cell(r.get(c, '')) for c in COLUMNS] for r in shown]
+  widths = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(COLUMNS)]
+  line = lambda xs: '  '.join(x.ljust(w) for x, w in zip(xs, widths))
+  return '\n'.join([line(COLUMNS), line(['-' * w for w in widths])] + [line(x) for x in cells])
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+  on_gpu = jax.devices()[0].platform == 'gpu'
+  ap = argparse.ArgumentParser(prog='bench train', description=__doc__.split('\n')[0])
+  ap.add_argument('--presets', default='small,base' if on_gpu else 'tiny')
+  ap.add_argument('--batch', type=int, default=1, help='packed rows (trajectories) per step')
+  ap.add_argument('--sample-batch', type=int, default=None,
+                  help='per-sample rows per step (default: batch * queries, the same samples per step)')
+  ap.add_argument('--traj-len', type=int, default=64)
+  ap.add_argument('--queries', type=int, default=25, help='query steps per trajectory')
+  ap.add_argument('--instr-len', type=int, default=40, help='instruction tokens (capped by the preset)')
+  ap.add_argument('--buckets', type=int, default=4, help='per-sample length buckets (compiles)')
+  ap.add_argument('--pad-multiple', type=int, default=64)
+  ap.add_argument('--iters', type=int, default=10)
+  ap.add_argument('--warmup', type=int, default=2)
+  ap.add_argument('--dtype', default='bfloat16' if on_gpu else 'float32',
+                  choices=['float32', 'bfloat16', 'float16'], help='model compute dtype')
+  ap.add_argument('--remat', action='store_true', help='rematerialise LLM blocks (cfg.remat)')
+  ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
+                  help='model config override, e.g. --set llm.depth=4 (repeatable)')
+  ap.add_argument('--peak-n', type=int, default=8192 if on_gpu else 512, help='matmul size for the peak rate')
+  ap.add_argument('--seed', type=int, default=0)
+  ap.add_argument('--out', default='bench_train.json')
+  args = ap.parse_args(argv)
+  if args.sample_batch is None:
+    args.sample_batch = args.batch * args.queries
+  for name, lo in (('batch', 1), ('sample_batch', 1), ('traj_len', 1), ('queries', 1), ('instr_len', 1),
+                   ('buckets', 1), ('pad_multiple', 1), ('iters', 1), ('warmup', 0), ('peak_n', 16)):
+    if getattr(args, name) < lo:
+      ap.error(f'--{name.replace("_", "-")} must be >= {lo}, got {getattr(args, name)}')
+  if args.queries > args.traj_len:
+    ap.error(f'--queries {args.queries} exceeds --traj-len {args.traj_len}')
+  for p in [x for x in args.presets.split(',') if x]:
+    if p not in PRESETS:
+      ap.error(f'unknown preset {p!r}; expected one of {sorted(PRESETS)}')
+  return args
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+  """CLI entry: prints the table, writes JSON to --out, returns the result dict."""
+  args = parse_args(argv)
+  dev = jax.devices()[0]
+  peak = matmul_rate(args.peak_n, jnp.dtype(args.dtype))
+  rows: list[Row] = []
+  for name in [x for x in args.presets.split(',') if x]:
+    try:
+      cfg = override(dataclasses.replace(PRESETS[name], dtype=args.dtype, remat=args.remat), args.set)
+    except ValueError as e:
+      rows.append(dict(preset=name, mode='config', error=str(e)))
+      continue
+    rows += bench_preset(name, cfg, args, peak['flops_per_s'])
+  result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
+                args=vars(args), matmul_peak=peak, rows=rows, summary=summarize(rows))
+  print(f'device: {dev.device_kind} ({dev.platform}, jax {jax.__version__}); measured {peak["dtype"]} '
+        f'matmul {peak["n"]}^3: {peak["flops_per_s"] / 1e12:.1f} TFLOP/s')
+  print(table(rows))
+  for name, s in result['summary'].items():
+    sp = 'n/a' if s['speedup'] is None else f'{s["speedup"]:.2f}x'
+    mfu = 'n/a' if s['packed_mfu_pct'] is None else f'{s["packed_mfu_pct"]:.1f}%'
+    goals = {k: v for k, v in s.items() if k.startswith('goal')}
+    fr = 'n/a' if s['flop_ratio'] is None else f'{s["flop_ratio"]:.2f}x'
+    print(f'{name}: packed / per-sample samples/s = {sp} (model FLOPs per sample ratio {fr}); '
+          f'packed MFU {mfu}; goals {goals}')
+  with open(args.out, 'w') as f:
+    json.dump(result, f, indent=1, default=str)
+  print(f'wrote {args.out}')
+  return result
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,121 @@
+"""Smoke tests of the training benchmark (`python -m experiments.bench train`) on CPU, tiny
+preset. The fast tests stub the jitted train step (no XLA compile of the model): batch
+building, the FLOP model, the table/JSON/summary and error recording. The `slow` test runs
+the real train step end to end."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from navid_jax import bench_train, model, sequence, train_state
+from navid_jax.config import get_config
+
+SMALL = ['--presets', 'tiny', '--batch', '1', '--iters', '1', '--warmup', '0', '--traj-len', '8',
+         '--queries', '3', '--instr-len', '8', '--peak-n', '32']
+
+
+@pytest.fixture
+def stub_step(monkeypatch):
+  """No compile: state = abstract params, step = identity with a zero loss. Records the
+  shapes of the batches it sees."""
+  seen = []
+
+  def init(key, cfg, tcfg):
+    return train_state.TrainState(jnp.zeros((), jnp.int32), model.abstract_params(cfg), None, None)
+
+  def jit_step(cfg, tcfg):
+    def step(state, batch):
+      seen.append((batch.meta.ids.shape, batch.frames.shape))
+      return state, {'loss': jnp.zeros(())}
+    return step
+
+  monkeypatch.setattr(train_state, 'init_train_state', init)
+  monkeypatch.setattr(train_state, 'jit_train_step', jit_step)
+  return seen
+
+
+def test_query_steps_and_bad_values():
+  st = bench_train.query_steps(64, 25)
+  assert len(st) == 25 and st[0] == 0 and st[-1] == 63 and st == sorted(set(st))
+  with pytest.raises(ValueError, match='queries must be in .*got 9'):
+    bench_train.query_steps(8, 9)
+  with pytest.raises(SystemExit):
+    bench_train.parse_args(['--presets', 'nope'])
+  with pytest.raises(SystemExit):
+    bench_train.parse_args(['--batch', '0'])
+
+
+def test_batches():
+  cfg = get_config('tiny')
+  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tp = sequence.Template.build(tok, cfg)
+  trajs = bench_train.synthetic_trajectories(tok, cfg, 2, 8, 3, 8)
+  key = jax.random.key(0)
+  b, st = bench_train.packed_batch(tp, cfg, trajs, key, 64)
+  assert st['seq_len'] % 64 == 0 and b.meta.ids.shape == (2, st['seq_len'])
+  assert b.frames.shape[:2] == (2, 8) and b.frames.dtype == jnp.uint8 and st['samples_per_step'] == 6
+  # loss weights: each branch's answer-predicting tokens sum to 1
+  assert np.isclose(float(jnp.sum(b.meta.loss_w * (b.meta.target >= 0))), 6.0)
+  d = bench_train.mask_density(b.meta, cfg.history_capacity)
+  assert 0 < d < 0.5  # branches do not see each other: most of the dense mask is empty
+  samples = [(trajs[0], 0), (trajs[1], 2)]
+  b2, st2 = bench_train.per_sample_batch(tp, cfg, samples, key, 64)
+  assert b2.frames.shape[:2] == (2, 8) and st2['t_max'] == 7 and st2['samples_per_step'] == 2
+  assert np.isclose(float(jnp.sum(b2.meta.loss_w * (b2.meta.target >= 0))), 2.0)
+
+
+def test_step_flops_formula():
+  cfg = get_config('tiny')
+  counts = bench_train.flop_counts(model.abstract_params(cfg))
+  assert counts['llm'] < model.num_params(model.abstract_params(cfg)['llm'])  # embeddings left out
+  f1 = bench_train.step_flops(cfg, counts, 1, 100, 0)
+  assert f1['vision'] == 0 and f1['llm'] == 6 * counts['llm'] * 100
+  assert f1['attn'] == 12 * cfg.llm.depth * 100 ** 2 * cfg.llm.width
+  f2 = bench_train.step_flops(cfg, counts, 2, 100, 3, mask_density=0.5)
+  assert f2['llm'] == 2 * f1['llm'] and f2['vision'] > 0
+  assert np.isclose(f2['useful'], f2['total'] - 0.5 * f2['attn'])
+
+
+def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
+  out = tmp_path / 'bt.json'
+  res = bench_train.main(SMALL + ['--buckets', '2', '--out', str(out)])
+  saved = json.loads(out.read_text())
+  assert saved['device'] == jax.devices()[0].device_kind
+  rows = saved['rows']
+  assert not [r for r in rows if 'error' in r]
+  modes = [(r['mode'], r['bucket']) for r in rows]
+  assert modes[0] == ('packed', 'all') and modes[-1] == ('per_sample', 'all (pass)')
+  assert sum(m == 'per_sample' for m, _ in modes) == 3  # 2 buckets + the pass
+  assert all(r['samples_per_s'] > 0 and r['mfu_pct'] > 0 for r in rows)
+  assert rows[0]['samples_per_step'] == 3 and rows[1]['samples_per_step'] == 3  # batch * queries
+  s = saved['summary']['tiny']
+  assert s['speedup'] == pytest.approx(res['summary']['tiny']['speedup']) and s['flop_ratio'] > 0
+  assert saved['matmul_peak']['flops_per_s'] > 0
+  assert len(stub_step) == 3 and stub_step[0][1][1] == 8  # packed carries every frame
+  text = capsys.readouterr().out
+  assert jax.devices()[0].device_kind in text and 'mfu_pct' in text
+
+
+def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
+  def boom(*a, **k):
+    raise MemoryError('RESOURCE_EXHAUSTED: fake OOM')
+
+  monkeypatch.setattr(bench_train, 'packed_batch', boom)
+  res = bench_train.main(SMALL + ['--buckets', '1', '--out', str(tmp_path / 'bt.json')])
+  rows = res['rows']
+  assert rows[0]['mode'] == 'packed' and 'fake OOM' in rows[0]['error']
+  assert [r['bucket'] for r in rows[1:]] == ['0: t 0..7', 'all (pass)']
+  assert res['summary']['tiny']['speedup'] is None
+
+
+@pytest.mark.slow
+def test_real_train_step_end_to_end(tmp_path):
+  """The real jitted AdamW step (minutes on a loaded 2-core CPU: two compiles)."""
+  res = bench_train.main(SMALL + ['--buckets', '1', '--set', 'llm.depth=1', '--set', 'vision.depth=1',
+                                  '--out', str(tmp_path / 'bt.json')])
+  rows = res['rows']
+  assert not [r.get('error') for r in rows if 'error' in r]
+  assert all(np.isfinite(r['loss']) for r in rows if 'loss' in r)
+  assert res['summary']['tiny']['speedup'] > 0

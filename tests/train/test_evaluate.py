@@ -1,0 +1,228 @@
+"""The evaluator (`experiments/evaluation.py`, `python -m experiments.evaluate`): metrics of
+a scripted policy equal `sim.metrics` on its trajectories, the expert's SR, the outputs,
+determinism, clear errors for missing or corrupt run directories, and one agent run.
+
+All on the tiny sim preset with a 60-step cap; the forward run's rollout is compiled once
+(same batch size and recorded-frame count) and shared by the tests that use it."""
+import importlib.util
+import json
+import os
+import pathlib
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import evaluate, evaluation, pipeline
+from navid_jax import train_state as ts
+from navid_jax.config import get_config
+from sim import geodesic, metrics
+from sim.config import FORWARD, STOP, get_sim_config
+
+_spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
+helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(helpers)
+
+T = 60
+SCFG = get_sim_config('tiny', max_steps=T)
+N = 3
+
+
+def _numbers(results: dict) -> dict:
+  """results.json without the timing fields (the only ones allowed to differ between runs)."""
+  drop = {'compile_s', 'rollout_s', 'sec_per_batched_step', 'sec_per_episode_step'}
+  return {s: {k: v for k, v in summ.items() if k not in drop} for s, summ in results['splits'].items()}
+
+
+@pytest.fixture(scope='module')
+def forward_run(tmp_path_factory):
+  out = str(tmp_path_factory.mktemp('eval_forward'))
+  res = evaluation.run_evaluation(evaluation.baseline_policy('forward'), SCFG, out, ['val_seen', 'val_unseen'],
+                                  episodes=N, seed=0, videos=1, log=lambda s: None)
+  return out, res
+
+
+def test_forward_metrics_equal_sim_metrics(forward_run):
+  """The evaluator's per-episode and aggregated metrics equal sim.metrics recomputed from
+  the forward policy's own trajectories (forward until the cap, forced stop at step T-1)."""
+  out, results = forward_run
+  policy = evaluation.baseline_policy('forward')
+  res = evaluation.evaluate_split(policy, 'val_seen', N, SCFG, seed=0, videos=1)  # the fixture's compile
+  (idx, w, roll, keep), = res['outs']
+  assert keep == N and not roll['error'].any()
+  want_prims = np.array([FORWARD] * (T - 1) + [STOP])
+  np.testing.assert_array_equal(roll['primitives'], np.broadcast_to(want_prims, (N, T)))
+  assert roll['stopped'].all() and (roll['track_len'] == T + 1).all()
+  occ = jax.vmap(lambda s: geodesic.occupancy_grid(s, SCFG))(w.scenes)
+  fields = jax.vmap(lambda o, g: geodesic.distance_field(o, g, SCFG))(occ, w.episodes.goal)
+  ep = w.episodes
+  f = jax.jit(jax.vmap(lambda r, *a: metrics.trajectory_metrics(*a, SCFG, success_radius=r),
+                       in_axes=(None,) + (0,) * 8))   # the radius traced: one compile for both
+  for r in evaluation.RADII:
+    ref = jax.device_get(f(r, fields, roll['track'], roll['track_len'], roll['stopped'], ep.start[:, :2],
+                           ep.waypoints, ep.n_waypoints, ep.geodesic))
+    got = res['metrics'][evaluation.rkey(r)]
+    for k in metrics.NAMES:
+      np.testing.assert_allclose(got[k], ref[k], rtol=1e-6, atol=1e-6, err_msg=f'{k} at r={r}')
+    agg = metrics.aggregate(ref)
+    for k, v in results['splits']['val_seen']['radius'][evaluation.rkey(r)].items():
+      assert v == pytest.approx(agg[k], rel=1e-6, abs=1e-9), (k, r)
+  np.testing.assert_allclose(res['metrics']['1.0']['tl'], roll['path_length'], rtol=1e-5)
+  assert results['splits']['val_seen']['valid_action_share'] == 1.0
+
+
+def test_sampler_failures_left_out(forward_run):
+  """An episode the sampler could not build (error) is recorded but left out of the means;
+  pipeline.worlds skips invalid samples, so a real run has none."""
+  out, results = forward_run
+  assert all(summ['sampler_failures'] == 0 for summ in results['splits'].values())
+  rec = lambda e, q, i: dict(error=e, queries=q, invalid_actions=i, steps=T)
+  m = dict(success=np.array([1.0, 0.0]), oracle_success=np.array([1.0, 0.0]), spl=np.array([0.5, 0.0]),
+           ne=np.array([0.5, np.inf]), tl=np.array([3.0, 0.0]), ndtw=np.array([0.8, 0.1]),
+           sdtw=np.array([0.8, 0.0]), valid=np.array([True, True]))
+  res = dict(records=[rec(False, 4, 1), rec(True, 0, 0)], metrics={'1.0': m}, timing={})
+  summ = evaluation.summarize(evaluation.Policy('a', 'agent'), res)
+  assert summ['sampler_failures'] == 1 and summ['radius']['1.0']['episodes'] == 1
+  assert summ['radius']['1.0']['ne'] == 0.5 and summ['radius']['1.0']['success'] == 1.0
+  assert summ['valid_action_share'] == 0.75
+
+
+def test_outputs_written(forward_run):
+  from PIL import Image
+  out, results = forward_run
+  on_disk = json.load(open(os.path.join(out, 'results.json')))
+  assert on_disk['splits'].keys() == {'val_seen', 'val_unseen'} and on_disk['missing_baselines'] == ['seq2seq-rgb']
+  md = open(os.path.join(out, 'results.md')).read()
+  for s in ('val_seen', 'val_unseen'):
+    for r in ('1.0', '3.0'):
+      assert f'| {s} | {r} |' in md
+  assert all(c in md for c in ('TL', 'NE', 'OS', 'SR', 'SPL', 'nDTW', 'SDTW'))
+  recs = [json.loads(l) for l in open(os.path.join(out, 'episodes.jsonl'))]
+  assert len(recs) == 2 * N
+  r0 = recs[0]
+  assert {'split', 'index', 'instruction', 'metrics', 'path_length', 'steps'} <= r0.keys()
+  assert set(r0['metrics']) == {'1.0', '3.0'} and r0['steps'] == T and len(r0['track']) == T + 1
+  html = open(os.path.join(out, 'report.html')).read()
+  for s in ('val_seen', 'val_unseen'):
+    gif, png = f'media/{s}_00000.gif', f'media/{s}_00000_map.png'
+    assert f'src="{gif}"' in html and f'src="{png}"' in html
+    im = Image.open(os.path.join(out, gif))
+    assert im.n_frames == T and im.size[0] >= 256
+    assert Image.open(os.path.join(out, png)).size == (320, 320)
+  assert not os.path.exists(os.path.join(out, 'media', 'val_seen_00001.gif'))   # videos=1
+
+
+def test_deterministic(forward_run, tmp_path):
+  out, results = forward_run
+  again = evaluation.run_evaluation(evaluation.baseline_policy('forward'), SCFG, str(tmp_path),
+                                    ['val_seen', 'val_unseen'], episodes=N, seed=0, videos=1, log=lambda s: None)
+  assert _numbers(again) == _numbers(results)
+  assert open(tmp_path / 'episodes.jsonl').read() == open(os.path.join(out, 'episodes.jsonl')).read()
+
+
+def test_random_baseline_keys():
+  """Random primitives: deterministic per (seed, episode index, step), independent of the
+  batch they are drawn in; stop_prob 0 never stops, 1 always does."""
+  base = jax.random.key(3)
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(6))
+  a = np.asarray(evaluation._random_prims(keys, 5, 0.0))
+  b = np.asarray(evaluation._random_prims(keys[2:4], 5, 0.0))
+  np.testing.assert_array_equal(a[2:4], b)
+  draws = np.stack([np.asarray(evaluation._random_prims(keys, t, 0.0)) for t in range(40)])
+  assert set(np.unique(draws)) == {1, 2, 3}
+  assert (np.asarray(evaluation._random_prims(keys, 0, 1.0)) == STOP).all()
+  with pytest.raises(ValueError, match='seq2seq-rgb'):
+    evaluation.baseline_policy('seq2seq-rgb')
+  with pytest.raises(ValueError, match="'walk'"):
+    evaluation.baseline_policy('walk')
+
+
+def test_expert_succeeds():
+  res = evaluation.evaluate_split(evaluation.baseline_policy('expert'), 'val_seen', N, SCFG, seed=0)
+  summ = evaluation.summarize(evaluation.baseline_policy('expert'), res)
+  assert summ['sampler_failures'] == 0
+  assert summ['radius']['1.0']['success'] >= 0.99, res['metrics']['1.0']
+  assert summ['radius']['1.0']['spl'] > 0.5
+
+
+# ---- run directories ----------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def run_dir(tmp_path_factory):
+  """A tiny run directory: a freshly initialised state saved at step 0 with metrics."""
+  d = tmp_path_factory.mktemp('run')
+  cfg, tcfg = get_config('tiny'), ts.get_train_config('tiny')
+  state = ts.init_train_state(jax.random.key(0), cfg, tcfg)
+  ck = ts.open_checkpoints(d, cfg, tcfg, helpers.tokenizer())
+  ts.save(ck, state, {}, metrics={'spl': 0.0})
+  ck.close()
+  return d, state
+
+
+def test_load_agent(run_dir):
+  d, state = run_dir
+  policy, scfg = evaluation.load_agent(d, 'best', max_steps=T)
+  assert policy.kind == 'agent' and policy.source['step'] == 0 and scfg.image_size == 32
+  assert scfg.max_steps == T and policy.agent.acfg.max_steps == T
+  for a, b in zip(jax.tree.leaves(policy.params), jax.tree.leaves(state.params)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert evaluation.load_agent(d, 'latest', max_steps=T)[0].source['step'] == 0
+
+
+def test_bad_run_dirs(run_dir, tmp_path, capsys):
+  d, state = run_dir
+  missing = tmp_path / 'nope'
+  with pytest.raises(FileNotFoundError, match=f'{missing}.*does not exist'):
+    evaluation.load_agent(missing)
+  (tmp_path / 'empty').mkdir()
+  with pytest.raises(FileNotFoundError, match='no committed checkpoint'):
+    evaluation.load_agent(tmp_path / 'empty')
+  with pytest.raises(FileNotFoundError, match=r'step 7 .*have steps \[0\]'):
+    evaluation.load_agent(d, 7)
+  with pytest.raises(ValueError, match="'final'"):
+    evaluation.load_agent(d, 'final')
+  with pytest.raises(ValueError, match='renders 64 px.*expects 32 px'):
+    evaluation.load_agent(d, preset='small')
+  # No metrics saved: no best checkpoint.
+  nm = tmp_path / 'no_metrics'
+  ck = ts.open_checkpoints(nm, get_config('tiny'), ts.get_train_config('tiny'), helpers.tokenizer())
+  ts.save(ck, state, {})
+  ck.close()
+  with pytest.raises(FileNotFoundError, match='--checkpoint latest'):
+    evaluation.load_agent(nm, 'best')
+  # Corrupt state files: a ValueError naming the checkpoint, not orbax's traceback.
+  bad = tmp_path / 'corrupt'
+  shutil.copytree(d, bad)
+  for p in (bad / 'checkpoints' / '0' / 'state').rglob('*'):
+    if p.is_file():
+      p.write_bytes(b'garbage')
+  with pytest.raises(ValueError, match=f'checkpoint step 0 in .*{bad.name}.*could not be restored'):
+    evaluation.load_agent(bad, 'latest')
+  cfg_bad = tmp_path / 'corrupt_config'
+  shutil.copytree(d, cfg_bad)
+  for p in (cfg_bad / 'checkpoints' / '0' / 'config').rglob('*'):
+    if p.is_file():
+      p.write_text('{not json')
+  with pytest.raises((ValueError, FileNotFoundError), match=f'{cfg_bad.name}'):
+    evaluation.load_agent(cfg_bad, 'latest')
+  # The CLI: the message, exit status 2.
+  assert evaluate.main(['--run-dir', str(missing), '--episodes', '1']) == 2
+  assert str(missing) in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_agent_rollout(run_dir, tmp_path):
+  """The untrained agent from the run directory, end to end (candidate scoring: its
+  rollout compiles into the persistent cache; greedy decoding's host callback does not, so
+  greedy is covered by the share arithmetic in test_sampler_failures_left_out)."""
+  d, _ = run_dir
+  policy, scfg = evaluation.load_agent(d, 'best', max_steps=T)
+  res = evaluation.run_evaluation(policy, scfg, str(tmp_path), ['val_seen'], episodes=2, videos=1,
+                                  log=lambda s: None)
+  recs = [json.loads(l) for l in open(tmp_path / 'episodes.jsonl')]
+  assert all(r['queries'] >= 1 and len(r['actions']) == r['queries'] for r in recs)
+  assert all(r['primitives'][-1] == STOP and len(r['primitives']) == r['steps'] for r in recs)
+  assert res['splits']['val_seen']['valid_action_share'] == 1.0
+  assert res['source']['step'] == 0 and res['kind'] == 'agent'
+  assert (tmp_path / 'media' / 'val_seen_00000.gif').exists() and (tmp_path / 'report.html').exists()

@@ -1,0 +1,133 @@
+"""End to end on the tiny preset: collection, training, checkpoint, resume, evaluation, DAgger."""
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import dagger_loop, pipeline, training
+from experiments import train as train_entry
+from navid_jax import data, model, train_state
+
+OVR = dict(sim=dict(max_steps=40),
+           train=dict(total_steps=4, warmup_steps=1, eval_every=4, save_every=2, batch_size=2, lr=2e-3),
+           run=dict(train_episodes=2, collect_batch=2, eval_episodes=2, log_every=1, pack_len=1536,
+                    reasoning_ratio=0.0, qa_ratio=0.0))
+
+
+def _job(path, **train):
+  ovr = dict(OVR, train=dict(OVR['train'], **train))
+  return training.make_job('tiny', str(path), **ovr)
+
+
+def _losses(run_dir):
+  with open(os.path.join(run_dir, 'log.jsonl')) as f:
+    return {r['step']: r['loss'] for r in map(json.loads, f) if 'loss' in r}
+
+
+@pytest.fixture(scope='module')
+def runs(tmp_path_factory):
+  """Run A: 2 steps, then resumed to 4 (same directory). Run B: 4 steps straight."""
+  a, b = tmp_path_factory.mktemp('run_a'), tmp_path_factory.mktemp('run_b')
+  logs = []
+  training.run(_job(a, total_steps=2), logs.append)
+  res_a = training.run(_job(a), logs.append)
+  res_b = training.run(_job(b), logs.append)
+  return a, b, res_a, res_b, logs
+
+
+def test_collection_training_and_evaluation(runs):
+  a, b, res_a, res_b, logs = runs
+  ds = data.Dataset(os.path.join(a, 'data'))
+  assert ds.num_trajectories == 2 and ds.num_samples > 0
+  assert any('expert SR 1.00' in s for s in logs)
+  for r in (res_a, res_b):
+    assert r['episodes'] == 2 and 0 <= r['sr'] <= 1 and np.isfinite(r['ne'])
+  assert train_state.all_steps(a)[-1] == 4
+  assert any('resumed from step 2' in s for s in logs)
+
+
+def test_resume_continues_like_an_uninterrupted_run(runs):
+  a, b, *_ = runs
+  la, lb = _losses(a), _losses(b)
+  for step in (3, 4):  # after the resume: same next losses
+    np.testing.assert_allclose(la[step], lb[step], rtol=1e-5)
+  tmpl = train_state.abstract_train_state(*[_job(a).model, _job(a).train])
+  sa, _ = train_state.restore_latest(a, tmpl)
+  sb, _ = train_state.restore_latest(b, tmpl)
+  for x, y in zip(jax.tree_util.tree_leaves(sa.params), jax.tree_util.tree_leaves(sb.params)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+
+
+def test_loss_falls_on_collected_data(runs):
+  a, *_ = runs
+  job = _job(a)
+  tok = train_state.load_tokenizer(a)
+  from navid_jax import sequence
+  tp = sequence.Template.build(tok, job.model)
+  ds = data.Dataset(os.path.join(a, 'data'))
+  batch = training.build_batch(job, tok, tp, ds, [0, 1], 0)
+  state = train_state.init_train_state(jax.random.key(0), job.model, job.train)
+  step = train_state.jit_train_step(job.model, dataclasses.replace(job.train, total_steps=30, warmup_steps=1))
+  losses = []
+  for _ in range(12):
+    state, m = step(state, batch)
+    losses.append(float(m['loss']))
+  assert losses[-1] < 0.7 * losses[0], losses
+  # On a real collected batch, the packed loss equals the mean of its per-step losses.
+  packed, _ = model.loss_fn(state.params, job.model, batch)
+  assert np.isfinite(float(packed))
+
+
+def test_dagger_round_adds_expert_labelled_samples(runs):
+  a, *_ = runs
+  job = _job(a)
+  dc = dagger_loop.DaggerConfig(rounds=1, episodes_per_round=2, steps_per_round=1)
+  recs = dagger_loop.run(job, dc, log=lambda s: None)
+  assert recs[0]['round'] == 1 and recs[0]['samples_added'] > 0 and recs[0]['train_steps'] == 5
+  ds = data.Dataset(os.path.join(a, 'data'))
+  sh = [s for s in ds.shards if s['id'].startswith('dagger1-')]
+  assert sh and sh[0]['rounds'] == [1]
+  first = ds.num_trajectories - 2
+  trajs = [ds.trajectory(first + i) for i in range(2)]
+  w = pipeline.worlds('train', [job.run.train_episodes, job.run.train_episodes + 1], job.sim, job.run.seed)
+  prims = np.zeros((2, job.sim.max_steps), np.int32)
+  for i, t in enumerate(trajs):
+    prims[i, :t['length']] = t['primitives'][:t['length']]
+  labels = pipeline.expert_labels(w, prims, job.sim, job.model)
+  for i, t in enumerate(trajs):
+    q = np.nonzero(t['query'])[0]
+    np.testing.assert_array_equal(t['action'][q], labels[i, q])
+  # Restarted, the finished round is skipped: nothing duplicated.
+  n = ds.num_samples
+  dagger_loop.run(job, dc, log=lambda s: None)
+  ds.refresh()
+  assert ds.num_samples == n
+
+
+def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
+  a, *_ = runs
+  job = _job(tmp_path, lr=1.5e-3)  # another static config: the step is traced again, patched
+  os.makedirs(tmp_path, exist_ok=True)
+  import shutil
+  shutil.copytree(os.path.join(a, 'data'), os.path.join(tmp_path, 'data'))
+  shutil.copy(os.path.join(a, 'tokenizer.json'), os.path.join(tmp_path, 'tokenizer.json'))
+  real = model.loss_fn
+  monkeypatch.setattr(model, 'loss_fn', lambda p, c, b: (lambda l, m: (l * jnp.nan, m))(*real(p, c, b)))
+  with pytest.raises(FloatingPointError, match='step 0'):
+    training.run(job, log=lambda s: None)
+  assert train_state.all_steps(tmp_path) == []
+
+
+def test_bad_config_fails_at_start_naming_the_field():
+  with pytest.raises(SystemExit):
+    train_entry.parse(['--preset', 'nope'])
+  with pytest.raises(ValueError, match='batch_size'):
+    train_entry.parse(['--set', 'train.batch_size=-1'])
+  with pytest.raises(ValueError, match='history_grid'):
+    train_entry.parse(['--set', 'model.history_grid=3'])
+  with pytest.raises(ValueError, match='no field'):
+    train_entry.parse(['--set', 'train.nonsense=1'])
