@@ -8,11 +8,12 @@ Decision, per state (pose, next unreached waypoint index):
      of it (geodesic), or already geodesically nearer the goal than the waypoint is
      (the learner overtook it, so going back would not be on any shortest path).
   2. STOP when the goal is within min(cfg.expert_stop_radius, success_radius / 2), well
-     inside the success radius.
+     inside the success radius, or within 0.8 * success_radius when no move gets closer.
   3. Score every reachable heading yaw + a*turn by the field of the current waypoint at
      the point one forward move away; a move whose straight segment crosses an
-     occupied cell is penalised (BLOCK_COST), so a base stuck against a wall turns
-     toward the steepest free descent. FORWARD when the current heading scores within
+     occupied cell is penalised (BLOCK_COST; ten times more if it reaches a cell the
+     field cannot enter), so a base stuck against a wall turns toward the steepest free
+     descent. FORWARD when the current heading scores within
      TIE_M of the best (and is free, or everything is blocked), else turn the shorter
      way toward the best heading. The best heading of a fixed position does not change
      while turning in place, so turns never oscillate.
@@ -31,9 +32,13 @@ TIE_M = 0.005        # metres: prefer FORWARD when within this of the best headi
 _SAMPLES = 5         # points checked along a forward move (every 5 cm at 0.25 m)
 
 
-def waypoint_fields(occ_YX: jax.Array, waypoints_W2: jax.Array, cfg: SimConfig) -> jax.Array:
-  """f32[Wp,Y,X]: geodesic field to each waypoint slot (unused slots repeat the goal)."""
-  return jax.vmap(lambda t: geodesic.distance_field(occ_YX, t, cfg))(waypoints_W2)
+def waypoint_fields(occ_YX: jax.Array, waypoints_W2: jax.Array, cfg: SimConfig,
+                    reach_YX: jax.Array | None = None) -> jax.Array:
+  """f32[Wp,Y,X]: geodesic field to each waypoint slot (unused slots repeat the goal).
+
+  Pass reach_YX = geodesic.reach_grid(scene, cfg) so the fields stay finite where a
+  learner wedged the robot into a pocket narrower than the inflation (recommended)."""
+  return jax.vmap(lambda t: geodesic.distance_field(occ_YX, t, cfg, reach_YX=reach_YX))(waypoints_W2)
 
 
 def advance_waypoint(fields_WYX, waypoints_W2, n_waypoints, xy, wp_idx, cfg: SimConfig):
@@ -59,10 +64,16 @@ def _heading_scores(field_YX, occ_YX, xy, yaw, cfg: SimConfig):
   u_A2 = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
   frac = jnp.arange(1, _SAMPLES + 1) / _SAMPLES                           # [S]
   pts_AS2 = xy + cfg.forward_m * frac[None, :, None] * u_A2[:, None]
-  occ_AS = geodesic.occupied_at(occ_YX, pts_AS2.reshape(-1, 2), cfg).reshape(n_a, _SAMPLES)
+  flat = pts_AS2.reshape(-1, 2)
+  occ_AS = geodesic.occupied_at(occ_YX, flat, cfg).reshape(n_a, _SAMPLES)
+  # Cells the field cannot enter at all (+inf: obstacle cores when the fields were built
+  # with reach_YX) block harder than the inflation band, so a robot wedged inside the
+  # band moves along or out of it rather than pushing into the obstacle.
+  field_inf = ~jnp.isfinite(geodesic.field_at_cells(field_YX, flat, cfg)).reshape(n_a, _SAMPLES)
   blocked = occ_AS.any(-1)
   d_end = jax.vmap(lambda p: geodesic.distance_at(field_YX, p, cfg))(pts_AS2[:, -1])
-  return jnp.where(blocked, d_end + BLOCK_COST, d_end), blocked
+  penalty = BLOCK_COST * (blocked.astype(jnp.float32) + 10.0 * field_inf.any(-1))
+  return d_end + penalty, blocked
 
 
 def expert_action(fields_WYX: jax.Array, occ_YX: jax.Array, waypoints_W2: jax.Array,
@@ -91,7 +102,10 @@ def expert_action(fields_WYX: jax.Array, occ_YX: jax.Array, waypoints_W2: jax.Ar
   n_a = score.shape[0]
   turn = jnp.where(best <= n_a // 2, LEFT, RIGHT)     # ang increases counter-clockwise
   act = jnp.where(forward, FORWARD, turn)
-  act = jnp.where(at_goal | ~jnp.isfinite(score[best]) | ~ok, STOP, act)
+  # Near the goal with no move that gets closer (an obstacle in the way): stop here,
+  # still well inside the success radius, rather than turn in place until the step cap.
+  stuck_near = (d_goal < 0.8 * cfg.success_radius) & (score[best] >= d_goal)
+  act = jnp.where(at_goal | stuck_near | ~jnp.isfinite(score[best]) | ~ok, STOP, act)
   return act.astype(jnp.int32), jnp.where(ok, idx, wp_idx).astype(jnp.int32)
 
 

@@ -38,6 +38,8 @@ MOVES = tuple((dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)
               if (dy, dx) != (0, 0) and math.gcd(abs(dy), abs(dx)) == 1)
 MOVE_LEN = tuple(math.hypot(dy, dx) for dy, dx in MOVES)
 _PAD = 2
+SNAP_M = 0.4   # metres: how far distance_at looks for free cells from an occupied point
+REACH_FRAC = 0.9   # reach_grid: clearance above this fraction of robot_radius (contacts are soft)
 
 
 def cell_centres(cfg: SimConfig) -> jax.Array:
@@ -85,15 +87,25 @@ def clearance(scene: Scene, xy_P2: jax.Array) -> jax.Array:
   return jnp.min(geom_distances(scene, xy_P2), axis=-1)
 
 
+def clearance_grid(scene: Scene, cfg: SimConfig) -> jax.Array:
+  """f32[Y,X] clearance of every cell centre (distance to the nearest obstacle footprint)."""
+  n = cfg.grid_cells
+  return clearance(scene, cell_centres(cfg).reshape(n * n, 2)).reshape(n, n)
+
+
 def occupancy_grid(scene: Scene, cfg: SimConfig) -> jax.Array:
   """bool[Y,X]: True where a base centred at the cell centre would touch an obstacle.
 
   Inflation radius is cfg.robot_radius + cfg.nav_margin. vmap over scenes for a batch.
   """
-  n = cfg.grid_cells
-  xy = cell_centres(cfg).reshape(n * n, 2)
-  occ = clearance(scene, xy) <= cfg.robot_radius + cfg.nav_margin
-  return occ.reshape(n, n)
+  return clearance_grid(scene, cfg) <= cfg.robot_radius + cfg.nav_margin
+
+
+def reach_grid(scene: Scene, cfg: SimConfig) -> jax.Array:
+  """bool[Y,X]: cells a base can physically stand on (clearance > REACH_FRAC * radius),
+  a superset of the free cells: it adds the nav_margin band and pockets narrower than
+  the inflation, where a learner can wedge the robot. See distance_field(reach_YX=...)."""
+  return clearance_grid(scene, cfg) > REACH_FRAC * cfg.robot_radius
 
 
 def _shifted(d_YX: jax.Array, dy: int, dx: int) -> jax.Array:
@@ -125,22 +137,7 @@ def seed_field(occ_YX: jax.Array, target_xy: jax.Array, cfg: SimConfig) -> jax.A
   return jnp.where(seeds & jnp.all(jnp.isfinite(target_xy)), dist, jnp.inf)
 
 
-def distance_field(occ_YX: jax.Array, target_xy: jax.Array, cfg: SimConfig,
-                   max_iters: int | None = None) -> jax.Array:
-  """Geodesic distance (metres) from every cell to target_xy f32[2] -> f32[Y,X].
-
-  Occupied and unreachable cells are +inf. Runs relaxation sweeps (two per loop
-  iteration) under lax.while_loop until no value drops by more than 1e-6 m, or
-  max_iters iterations (default N*N/2, far above any real path). vmap over scenes
-  and/or targets; under vmap the loop runs until every member has converged.
-  """
-  n = cfg.grid_cells
-  if occ_YX.shape != (n, n):
-    raise ValueError(f'occupancy shape {occ_YX.shape} does not match grid_cells {n}')
-  max_iters = (n * n) // 2 if max_iters is None else max_iters
-  free = ~occ_YX
-  res = cfg.grid_res
-
+def _relax_until_converged(d0, free, fixed, res, max_iters):
   def cond(c):
     _, changed, it = c
     return changed & (it < max_iters)
@@ -148,22 +145,51 @@ def distance_field(occ_YX: jax.Array, target_xy: jax.Array, cfg: SimConfig,
   def body(c):
     d, _, it = c
     d2 = relax(relax(d, free, res), free, res)
+    d2 = jnp.where(fixed, d, d2)
     return d2, jnp.any(d2 < d - 1e-6), it + 1
 
-  d0 = seed_field(occ_YX, target_xy, cfg)
   d, _, _ = jax.lax.while_loop(cond, body, (d0, jnp.array(True), jnp.array(0)))
   return d
+
+
+def distance_field(occ_YX: jax.Array, target_xy: jax.Array, cfg: SimConfig,
+                   max_iters: int | None = None, reach_YX: jax.Array | None = None) -> jax.Array:
+  """Geodesic distance (metres) from every cell to target_xy f32[2] -> f32[Y,X].
+
+  Occupied and unreachable cells are +inf. Runs relaxation sweeps (two per loop
+  iteration) under lax.while_loop until no value drops by more than 1e-6 m, or
+  max_iters iterations (default N*N/2, far above any real path). vmap over scenes
+  and/or targets; under vmap the loop runs until every member has converged.
+  With reach_YX (`reach_grid`), a second phase extends the field into the occupied
+  cells a base can still stand on, with the free cells' values held fixed: free-cell
+  distances are unchanged, and a robot wedged where the learner drove it still gets a
+  finite value pointing back to free space (the wall core, clearance below
+  REACH_FRAC * radius, stays +inf, and is 4+ cells wide, so nothing leaks through it).
+  """
+  n = cfg.grid_cells
+  if occ_YX.shape != (n, n):
+    raise ValueError(f'occupancy shape {occ_YX.shape} does not match grid_cells {n}')
+  max_iters = (n * n) // 2 if max_iters is None else max_iters
+  free = ~occ_YX
+  res = cfg.grid_res
+  d0 = seed_field(occ_YX, target_xy, cfg)
+  d = _relax_until_converged(d0, free, jnp.zeros_like(free), res, max_iters)
+  if reach_YX is None:
+    return d
+  return _relax_until_converged(d, free | reach_YX, free, res, max_iters)
 
 
 def distance_at(field_YX: jax.Array, xy: jax.Array, cfg: SimConfig) -> jax.Array:
   """Geodesic distance at a continuous point xy f32[2] -> f32[] (vmap for many points).
 
   Bilinear between the four surrounding cell centres when all four are finite;
-  otherwise (next to an obstacle, inside its inflation, at the border) the minimum
-  over the 5x5 cells around xy of field + straight-line distance, i.e. a local snap to
-  the nearest free cells, which keeps the value finite for a base pressed against a
-  wall without reaching through it (a wall plus inflation is wider than 2 cells).
-  Non-finite xy, or a point with no finite cell within 2 cells, gives +inf.
+  otherwise (next to an obstacle, inside its inflation, at the border) the minimum of
+  field + straight-line distance over the cells within SNAP_M of xy, i.e. a local snap
+  to the nearest free cells. That keeps the value finite for a base pressed against a
+  wall or wedged in a pocket narrower than the inflation, without reaching through a
+  wall: the free cells behind a wall are at least 2 * inflation + wall thickness
+  (0.56 m) from a base touching it. Non-finite xy, or no finite cell within SNAP_M,
+  gives +inf.
   """
   n = cfg.grid_cells
   res = cfg.grid_res
@@ -181,7 +207,8 @@ def distance_at(field_YX: jax.Array, xy: jax.Array, cfg: SimConfig) -> jax.Array
   bil = jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0) * w)
   # Window fallback around the nearest cell.
   c = jnp.round(f).astype(jnp.int32)
-  off = jnp.arange(-2, 3)
+  h = int(math.ceil(SNAP_M / res))
+  off = jnp.arange(-h, h + 1)
   wx = c[0] + off[None, :]
   wy = c[1] + off[:, None]
   winb = (wx >= 0) & (wx < n) & (wy >= 0) & (wy < n)
@@ -189,7 +216,7 @@ def distance_at(field_YX: jax.Array, xy: jax.Array, cfg: SimConfig) -> jax.Array
   centre_x = (wx + 0.5) * res
   centre_y = (wy + 0.5) * res
   gap = jnp.sqrt((centre_x - xy[0]) ** 2 + (centre_y - xy[1]) ** 2)
-  win = jnp.min(jnp.where(winb, wv + gap, jnp.inf))
+  win = jnp.min(jnp.where(winb & (gap <= SNAP_M), wv + gap, jnp.inf))
   out = jnp.where(bil_ok, bil, win)
   return jnp.where(ok_xy, out, jnp.inf)
 
@@ -201,6 +228,14 @@ def occupied_at(occ_YX: jax.Array, xy_P2: jax.Array, cfg: SimConfig) -> jax.Arra
   inb = jnp.all((i >= 0) & (i < n), axis=-1)
   occ = occ_YX[jnp.clip(i[:, 1], 0, n - 1), jnp.clip(i[:, 0], 0, n - 1)]
   return occ | ~inb
+
+
+def field_at_cells(field_YX: jax.Array, xy_P2: jax.Array, cfg: SimConfig) -> jax.Array:
+  """f32[P]: the field at each point's own cell (no interpolation); +inf off the grid."""
+  n = cfg.grid_cells
+  i = jnp.floor(jnp.where(jnp.isfinite(xy_P2), xy_P2, -1.0) / cfg.grid_res).astype(jnp.int32)
+  inb = jnp.all((i >= 0) & (i < n), axis=-1)
+  return jnp.where(inb, field_YX[jnp.clip(i[:, 1], 0, n - 1), jnp.clip(i[:, 0], 0, n - 1)], jnp.inf)
 
 
 def trace_path(field_YX: jax.Array, start_xy: jax.Array, cfg: SimConfig,
