@@ -4,20 +4,22 @@ Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D widt
 V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + C*Nh + Ls + A*La):
+Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + A*La):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
-  [P, P + C*Nh)          ring: history frame k at P + (k mod C)*Nh
+  [P, P + (C+1)*Nh)      ring: history frame k at P + (k mod (C+1))*Nh
   [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
   [.., + A*La)           answer tokens (greedy) or the A answer candidates
 Every slot carries the `sequence.TokenMeta` fields that matter for the mask (kind, frame,
 branch, cand, pos), and masks come from `sequence.attention_mask`, so what the agent
 attends to is what the packed training sequence showed, also after the ring wraps.
 
-Per call of `act` with frame x_t: the frame passes the ViT once; if the episode's queue of
-primitives is empty, the suffix is computed over the cached prefix + history, the answer
-is chosen (candidate scoring, or greedy decoding + the regex parser), and the queue is
-filled; then the frame's history tokens are appended to the ring (their keys/values
-computed over the cache), and one primitive is popped. Vision cost per step: one frame.
+Per call of `act` with frame x_t: the frame passes the ViT once; its history tokens are
+appended to the ring (keys/values computed over the cache); if the episode's queue of
+primitives is empty, the suffix is computed over the cached prefix + history in the same
+LLM pass, and with candidate scoring all A answers too (one read of the LLM weights per
+query step; the mask keeps frame t's own history tokens out of the query at t, and the
+ring's spare frame slot keeps frame t-C visible to it). The answer is chosen (candidate
+scoring, or greedy decoding + the regex parser), the queue filled, one primitive popped.
 """
 from __future__ import annotations
 
@@ -95,7 +97,8 @@ class Agent:
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
     self.ring0 = self.P
-    self.sfx0 = self.P + self.C * self.nh
+    self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
+    self.sfx0 = self.P + self.R * self.nh
     self.ans0 = self.sfx0 + self.Ls
     self.S = self.ans0 + self.A * self.La
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
@@ -189,10 +192,23 @@ class Agent:
     need = live & (state.qlen == 0)
     kq, _ = jax.random.split(key)
     v = cfg.llm.vocab_size
-    no_query = (state.cache, state.slots, jnp.full((b,), -1, jnp.int32), jnp.zeros((b, v), jnp.float32),
-                jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool))
+    # This frame's history tokens, to the ring (live episodes only).
+    t = state.t
+    j = jnp.arange(self.nh)
+    pos = self.P + t[:, None] * self.nh + j
+    hm = TokenMeta(None, None, None, None, jnp.where(live[:, None], HIST, PAD) * jnp.ones_like(pos),
+                   jnp.broadcast_to(t[:, None], pos.shape), -jnp.ones_like(pos), -jnp.ones_like(pos),
+                   pos, None, None)
+    ring = self.ring0 + (t % self.R)[:, None] * self.nh + j
+    hist = (hm, hist_BND, ring)
+
+    def append_only():
+      _, cache, slots = self._run(params, state.cache, state.slots, hm, hist_BND, ring)
+      return (cache, slots, jnp.full((b,), -1, jnp.int32), jnp.zeros((b, v), jnp.float32),
+              jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool))
+
     cache, slots, action, logits, answer, invalid = jax.lax.cond(
-        jnp.any(need), lambda: self._query(params, state, cur_BND, need, kq), lambda: no_query)
+        jnp.any(need), lambda: self._query(params, state, hist, cur_BND, need, kq), append_only)
     action = jnp.where(need, action, -1)
     # Fill the queue where queried (an invalid greedy answer executes as stop).
     act_ok = jnp.where(action >= 0, action, 0)
@@ -202,15 +218,6 @@ class Agent:
       act_ok = jnp.where(forced_action >= 0, jnp.minimum(forced_action, self.A - 1), act_ok)
     queue = jnp.where(need[:, None], self.prims[act_ok], state.queue)
     qlen = jnp.where(need, self.counts[act_ok], state.qlen)
-    # Append this frame's history tokens to the ring (live episodes only).
-    t = state.t
-    j = jnp.arange(self.nh)
-    pos = self.P + t[:, None] * self.nh + j
-    hm = TokenMeta(None, None, None, None, jnp.where(live[:, None], HIST, PAD) * jnp.ones_like(pos),
-                   jnp.broadcast_to(t[:, None], pos.shape), -jnp.ones_like(pos), -jnp.ones_like(pos),
-                   pos, None, None)
-    ring = self.ring0 + (t % self.C)[:, None] * self.nh + j
-    _, cache, slots = self._run(params, cache, slots, hm, hist_BND, ring)
     # Pop one primitive; the step cap forces a stop.
     prim = jnp.where(qlen > 0, queue[:, 0], 0)
     capped = state.steps + 1 >= self.acfg.max_steps
@@ -223,30 +230,41 @@ class Agent:
                          steps=state.steps + live, done=done)
     return new, prim, Info(need, action, logits, answer, invalid)
 
-  def _query(self, params, state: AgentState, cur_BND, need, key):
-    """Suffix over the cache, then choose an action. Rows not in `need` write nothing."""
+  def _query(self, params, state: AgentState, hist, cur_BND, need, key):
+    """One LLM pass over [frame t's history tokens, the suffix, (the A candidates)] for the
+    whole batch, then the action choice. Rows not in `need` write only their history."""
     cfg, b = self.cfg, state.t.shape[0]
     t = state.t
     sfx = state.sfx
     real = (sfx.kind != PAD) & need[:, None]
     shift = lambda a: jnp.where(real, a, 0)
-    meta = TokenMeta(sfx.ids, sfx.src, sfx.src_frame, sfx.src_tok,
-                     jnp.where(real, sfx.kind, PAD), shift(jnp.broadcast_to(t[:, None], sfx.kind.shape)),
-                     shift(jnp.broadcast_to(t[:, None], sfx.kind.shape)), jnp.full(sfx.kind.shape, -1, jnp.int32),
+    tt = jnp.broadcast_to(t[:, None], sfx.kind.shape)
+    meta = TokenMeta(sfx.ids, sfx.src, sfx.src_frame, sfx.src_tok, jnp.where(real, sfx.kind, PAD),
+                     shift(tt), shift(tt), jnp.full(sfx.kind.shape, -1, jnp.int32),
                      shift(sfx.pos + t[:, None] * self.nh), sfx.target, sfx.loss_w)
     text = llm.embed(params['llm'], sfx.ids, cfg.compute_dtype)
     cur = jnp.take_along_axis(cur_BND, jnp.clip(sfx.src_tok, 0, self.nc - 1)[..., None], axis=1)
     emb = jnp.where((sfx.src == SRC_CUR)[..., None], cur, text)
-    # Clear the previous query's suffix and answer slots, then write the new suffix.
+    sidx = jnp.broadcast_to(self.sfx0 + jnp.arange(self.Ls), (b, self.Ls))
+    pos_last = jnp.take_along_axis(meta.pos, state.sfx_last[:, None], axis=1)[:, 0]
+    hm, hemb, ring = hist
+    parts = [(hm, hemb, ring), (meta, emb, sidx)]
+    if self.acfg.decode == 'candidates':
+      parts.append(self._candidate_tokens(params, t, pos_last, need))
+    cat = lambda *xs: jnp.concatenate(xs, axis=1)
+    fields = ('kind', 'frame', 'branch', 'cand', 'pos')
+    allm = TokenMeta(None, None, None, None, *[cat(*[getattr(p[0], f) for p in parts]) for f in fields],
+                     None, None)
+    # Clear the previous query's suffix and answer slots, then write everything in one pass.
     region = jnp.arange(self.S) >= self.sfx0
     slots = state.slots._replace(kind=jnp.where(region & need[:, None], PAD, state.slots.kind))
-    sidx = jnp.broadcast_to(self.sfx0 + jnp.arange(self.Ls), (b, self.Ls))
-    hidden, cache, slots = self._run(params, state.cache, slots, meta, emb, sidx)
-    h_last = jnp.take_along_axis(hidden, state.sfx_last[:, None, None], axis=1)
+    hidden, cache, slots = self._run(params, state.cache, slots, allm, cat(*[p[1] for p in parts]),
+                                     cat(*[p[2] for p in parts]))
+    h_sfx = hidden[:, self.nh:self.nh + self.Ls]
+    h_last = jnp.take_along_axis(h_sfx, state.sfx_last[:, None, None], axis=1)
     logits = llm.logits_from_hidden(params['llm'], cfg.llm, h_last)[:, 0]
-    pos_last = jnp.take_along_axis(meta.pos, state.sfx_last[:, None], axis=1)[:, 0]
     if self.acfg.decode == 'candidates':
-      action, cache, slots = self._candidates(params, cache, slots, logits, t, pos_last, need, key)
+      action = self._choose(params, hidden[:, self.nh + self.Ls:], logits, key)
       answer = jnp.full((b, self.La), self.tp.pad_id, jnp.int32)
       invalid = jnp.zeros((b,), bool)
     else:
@@ -256,8 +274,8 @@ class Agent:
       action = jnp.where(invalid, 0, action)
     return cache, slots, action, logits, answer, invalid
 
-  def _candidates(self, params, cache, slots, logits_last, t, pos_last, need, key):
-    """Score all A valid answers in one pass over the shared cached prefix + suffix."""
+  def _candidate_tokens(self, params, t, pos_last, need):
+    """(meta, embeddings, slots) of all A valid answers after the suffix, [B, A*La]."""
     b, a, la = t.shape[0], self.A, self.La
     ids = jnp.broadcast_to(self.cand_ids.reshape(1, a * la), (b, a * la))
     real = jnp.broadcast_to(self.cand_mask.reshape(1, a * la), (b, a * la)) & need[:, None]
@@ -267,9 +285,12 @@ class Agent:
     meta = TokenMeta(ids, None, None, None, jnp.where(real, BRANCH, PAD), fill(t[:, None]), fill(t[:, None]),
                      fill(cand[None]), pos_last[:, None] + 1 + k[None], None, None)
     emb = llm.embed(params['llm'], ids, self.cfg.compute_dtype)
-    sidx = fill(self.ans0 + jnp.arange(a * la)[None])
-    hidden, cache, slots = self._run(params, cache, slots, meta, emb, sidx)
-    lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden).reshape(b, a, la, -1)
+    return meta, emb, fill(self.ans0 + jnp.arange(a * la)[None])
+
+  def _choose(self, params, hidden_cand, logits_last, key):
+    """Score the A candidates (sum of token log-likelihoods) and pick one."""
+    b, a, la = hidden_cand.shape[0], self.A, self.La
+    lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand).reshape(b, a, la, -1)
     aligned = jnp.concatenate([jnp.broadcast_to(logits_last[:, None, None], (b, a, 1, lg.shape[-1])),
                                lg[:, :, :-1]], axis=2)
     scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask)
@@ -277,7 +298,7 @@ class Agent:
       action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)
     else:
       action = jnp.argmax(scores, -1)
-    return action.astype(jnp.int32), cache, slots
+    return action.astype(jnp.int32)
 
   def _greedy(self, params, cache, slots, logits_last, t, pos_last, need, key):
     """Free decoding of La tokens with the KV cache (greedy, or sampled with temperature)."""

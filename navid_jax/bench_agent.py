@@ -60,7 +60,7 @@ def cache_info(ag: agent_lib.Agent, batch: int = 1) -> dict[str, Any]:
   """Slot layout and bytes of the agent's KV cache (k and v) for `batch` episodes."""
   c = ag.cfg.llm
   per_slot = c.depth * 2 * c.kv_heads * c.head_dim * jnp.dtype(ag.cfg.compute_dtype).itemsize
-  return dict(P=ag.P, C=ag.C, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, S=ag.S, bytes_per_slot=per_slot,
+  return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, S=ag.S, bytes_per_slot=per_slot,
               bytes_per_episode=ag.S * per_slot, bytes=batch * ag.S * per_slot)
 
 

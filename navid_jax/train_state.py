@@ -144,7 +144,9 @@ def config_from_dict(cls: type, d: dict, _path: str = '') -> Any:
 
 def lr_schedule(tcfg: TrainConfig) -> optax.Schedule:
   """Linear warm-up 0 -> lr over warmup_steps, then cosine to lr * end_lr_frac at total_steps
-  (constant after)."""
+  (constant after). warmup_steps == total_steps: warm-up only."""
+  if tcfg.warmup_steps >= tcfg.total_steps:
+    return optax.linear_schedule(0.0, tcfg.lr, max(tcfg.warmup_steps, 1))
   return optax.warmup_cosine_decay_schedule(
       init_value=0.0, peak_value=tcfg.lr, warmup_steps=tcfg.warmup_steps,
       decay_steps=tcfg.total_steps, end_value=tcfg.lr * tcfg.end_lr_frac)
