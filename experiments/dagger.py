@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import dagger_loop, train
+from experiments import dagger_loop, enable_compile_cache, train
 
 
 def main(argv: list[str]) -> None:
@@ -24,6 +24,7 @@ def main(argv: list[str]) -> None:
   p.add_argument('--steps-per-round', type=int, default=d.steps_per_round)
   a, rest = p.parse_known_args(argv)
   job = train.parse(rest)
+  enable_compile_cache()
   dc = dagger_loop.DaggerConfig(a.rounds, a.episodes_per_round, a.beta, a.beta_decay, a.steps_per_round)
   try:
     records = dagger_loop.run(job, dc, log=lambda s: print(s, flush=True))

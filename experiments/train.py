@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from experiments import training
+from experiments import enable_compile_cache, training
 from navid_jax.config import override
 
 
@@ -28,7 +28,8 @@ def parse(argv: list[str]) -> training.Job:
 
 def main(argv: list[str]) -> None:
   job = parse(argv)
-  print(f'NaVid-JAX training: preset run dir {job.run_dir}', flush=True)
+  enable_compile_cache()
+  print(f'NaVid-JAX training: run dir {job.run_dir}', flush=True)
   result = training.run(job, log=lambda s: print(s, flush=True))
   print('final evaluation:', json.dumps(result))
 

@@ -56,7 +56,8 @@ class RunConfig:
 
 
 RUN_PRESETS = {
-    'tiny': RunConfig(),
+    # The embedded default: about 5 minutes on a 2-core CPU.
+    'tiny': RunConfig(train_episodes=16, collect_batch=16, eval_episodes=4, pack_len=1280, max_branches=3),
     'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=3072,
                        max_branches=8, log_every=50),
     'base': RunConfig(train_episodes=8192, collect_batch=256, eval_episodes=256, pack_len=4096,
@@ -215,6 +216,32 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> 
               ndtw=m['ndtw'], episodes=len(w.texts))
 
 
+# ---- curves ------------------------------------------------------------------------------
+
+def plot_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
+  """PNG of the training loss (blue) and answer accuracy (orange, right axis 0..1) from log.jsonl."""
+  from PIL import Image, ImageDraw
+  with open(log_path) as f:
+    recs = [r for r in map(json.loads, f) if 'loss' in r]
+  if len(recs) < 2:
+    return
+  w, h, m = size[0], size[1], 40
+  img = Image.new('RGB', size, 'white')
+  d = ImageDraw.Draw(img)
+  d.rectangle([m, m // 2, w - m, h - m], outline='black')
+  steps = [r['step'] for r in recs]
+  lo, hi = min(steps), max(steps)
+  lmax = max(r['loss'] for r in recs)
+  x = lambda st: m + (w - 2 * m) * (st - lo) / max(hi - lo, 1)
+  y = lambda v, top: h - m - (h - 1.5 * m) * v / top
+  d.line([(x(r['step']), y(r['loss'], lmax)) for r in recs], fill=(31, 119, 180), width=2)
+  acc = [r.get('answer_acc', r.get('token_acc')) for r in recs]
+  if None not in acc:
+    d.line([(x(r['step']), y(a, 1.0)) for r, a in zip(recs, acc)], fill=(255, 127, 14), width=2)
+  d.text((m, 4), f'loss (blue, max {lmax:.2f}) and answer accuracy (orange, 0..1); steps {lo}..{hi}', fill='black')
+  img.save(png_path)
+
+
 # ---- the job ---------------------------------------------------------------------------
 
 def run(job: Job, log=print) -> dict:
@@ -248,6 +275,7 @@ def run(job: Job, log=print) -> dict:
   step_fn = train_state.jit_train_step(cfg, tcfg)
   it = ds.batches(tcfg.seed, min(tcfg.batch_size, ds.num_trajectories), pos)
   result, t0, step = {}, time.time(), int(state.step)
+  step0, tokens = step, 0
   while step < tcfg.total_steps:
     idx, pos = next(it)
     batch = build_batch(job, tok, tp, ds, idx, step)
@@ -255,10 +283,15 @@ def run(job: Job, log=print) -> dict:
     if not bool(m['finite']):
       raise FloatingPointError(f'non-finite loss or gradient at step {step} (loss {float(m["loss"])})')
     step += 1
+    tokens += int(np.sum(np.asarray(batch.meta.kind) != sequence.PAD))
     if step % rc.log_every == 0 or step == 1:
-      rec = dict(step=step, loss=float(m['loss']), token_acc=float(m['token_acc']), lr=float(m['lr']),
-                 grad_norm=float(m['grad_norm']), sec=round(time.time() - t0, 1))
-      log(' '.join(f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items()))
+      el = time.time() - t0
+      eta = el / max(step - step0, 1) * (tcfg.total_steps - step)
+      rec = dict(step=step, loss=float(m['loss']), answer_acc=float(m['token_acc']), lr=float(m['lr']),
+                 grad_norm=float(m['grad_norm']), tok_per_s=round(tokens / max(el, 1e-9)),
+                 sec=round(el, 1), eta_s=round(eta))
+      log(f'[{step}/{tcfg.total_steps}] ' + ' '.join(
+          f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))
       jlog(rec)
     if step % tcfg.eval_every == 0 or step == tcfg.total_steps:
       result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
@@ -268,6 +301,7 @@ def run(job: Job, log=print) -> dict:
     elif step % tcfg.save_every == 0:
       train_state.save(ckpt, state, {'data_position': pos})
   ckpt.close()
+  plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   if not result:  # nothing left to train (already finished): evaluate what is there
     result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
   return result

@@ -75,8 +75,8 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     # CPU, a minute or two: loss visibly falls within a few hundred steps.
-    'tiny': TrainConfig(lr=1e-3, warmup_steps=20, total_steps=300, end_lr_frac=0.1, weight_decay=0.0,
-                        b2=0.99, batch_size=4, eval_every=100, save_every=100, keep=2),
+    'tiny': TrainConfig(lr=1e-3, warmup_steps=10, total_steps=80, end_lr_frac=0.1, weight_decay=0.0,
+                        b2=0.99, batch_size=4, eval_every=40, save_every=40, keep=2),
     'small': TrainConfig(lr=3e-4, warmup_steps=300, total_steps=6000, batch_size=16,
                          eval_every=1000, save_every=500),
     'base': TrainConfig(lr=2e-4, warmup_steps=500, total_steps=20000, batch_size=32,
