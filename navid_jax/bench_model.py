@@ -58,14 +58,10 @@ def random_params(cfg: LLMConfig, key: jax.Array, dtype: Any) -> llm.Params:
   shapes = jax.eval_shape(lambda k: llm.init_params(cfg, k), key)
   paths, tree = jax.tree_util.tree_flatten_with_path(shapes)
 
-  @jax.jit  # one compile for the whole tree; outputs are made in `dtype` directly
-  def make(key):
-    keys = jax.random.split(key, len(paths))
-    return [jnp.ones(s.shape, dtype) if 'norm' in jax.tree_util.keystr(p) else
-            (0.02 * jax.random.normal(k, s.shape, jnp.float32)).astype(dtype)
-            for (p, s), k in zip(paths, keys)]
-
-  leaves = make(key)
+  from navid_jax.bench_navid import _random_leaf  # per-leaf jit: a whole-tree jit compiles for minutes
+  keys = jax.random.split(key, len(paths))
+  leaves = [_random_leaf(k, tuple(s.shape), jnp.dtype(dtype), 'ones' if 'norm' in jax.tree_util.keystr(p)
+                         else 'normal') for (p, s), k in zip(paths, keys)]
   return jax.tree_util.tree_unflatten(tree, leaves)
 
 

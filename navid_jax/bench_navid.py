@@ -77,20 +77,20 @@ def random_navid_params(cfg: NaVidConfig, key: jax.Array, dtype: Any,
     return jax.tree_util.tree_unflatten(tree, [jnp.asarray(make_np[kd](s.shape), dtype)
                                                for (_, s), kd in zip(paths, kinds)])
 
-  @jax.jit
-  def make(key):
-    keys = jax.random.split(key, len(paths))
-    out = []
-    for (_, s), k, kd in zip(paths, keys, kinds):
-      if kd == 'ones':
-        out.append(jnp.ones(s.shape, dtype))
-      elif kd == 'zeros':
-        out.append(jnp.zeros(s.shape, dtype))
-      else:  # fused per leaf: random bits -> normal -> scale -> cast
-        out.append((0.02 * jax.random.normal(k, s.shape, jnp.float32)).astype(dtype))
-    return out
+  # One small jitted generator per distinct (shape, kind): a 7B tree has ~20 of them, and one
+  # jit over the whole tree took minutes to compile on an H200.
+  keys = jax.random.split(key, len(paths))
+  out = [_random_leaf(k, tuple(s.shape), jnp.dtype(dtype), kd) for (_, s), k, kd in zip(paths, keys, kinds)]
+  return jax.tree_util.tree_unflatten(tree, out)
 
-  return jax.tree_util.tree_unflatten(tree, make(key))
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _random_leaf(key, shape, dtype, kind):
+  if kind == 'ones':
+    return jnp.ones(shape, dtype)
+  if kind == 'zeros':
+    return jnp.zeros(shape, dtype)
+  return (0.02 * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
 
 
 def param_bytes(tree: Any) -> int:
