@@ -8,6 +8,7 @@ same run directory it resumes (data collection, then training from the last chec
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -15,8 +16,21 @@ from experiments import enable_compile_cache, training
 from navid_jax.config import override
 
 
+def fields_help(obj, prefix: str = '') -> list[str]:
+  """'section.field = default' for every scalar field of the (nested) job config."""
+  out = []
+  for f in dataclasses.fields(obj):
+    v = getattr(obj, f.name)
+    if dataclasses.is_dataclass(v):
+      out += fields_help(v, f'{prefix}{f.name}.')
+    elif prefix:
+      out.append(f'  {prefix}{f.name} = {v!r}')
+  return out
+
+
 def parse(argv: list[str]) -> training.Job:
-  p = argparse.ArgumentParser(prog='python -m experiments.train', description=__doc__,
+  epilog = 'settable fields (tiny defaults):\n' + '\n'.join(fields_help(training.make_job('tiny', 'runs/tiny')))
+  p = argparse.ArgumentParser(prog='python -m experiments.train', description=__doc__, epilog=epilog,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--preset', default='tiny', choices=sorted(training.RUN_PRESETS))
   p.add_argument('--run-dir', default=None, help='default runs/<preset>')
