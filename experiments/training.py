@@ -170,7 +170,8 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator) -> tu
   return ins, br
 
 
-def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> model.Batch:
+def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> tuple[model.Batch, int]:
+  """(batch of packed sequences, real tokens in it), built on the host."""
   cfg = job.model
   f_pad = job.sim.max_steps
   metas, frames, ids = [], [], []
@@ -188,8 +189,10 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> mode
   msk = np.zeros_like(iid, bool)
   for b, r in enumerate(ids):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
-  meta = jax.tree_util.tree_map(jnp.asarray, sequence.stack(metas))
-  return model.Batch(meta, jnp.asarray(np.stack(frames)), jnp.asarray(iid), jnp.asarray(msk))
+  stacked = sequence.stack(metas)
+  meta = jax.tree_util.tree_map(jnp.asarray, stacked)
+  batch = model.Batch(meta, jnp.asarray(np.stack(frames)), jnp.asarray(iid), jnp.asarray(msk))
+  return batch, int(np.sum(stacked.kind != sequence.PAD))
 
 
 # ---- evaluation ------------------------------------------------------------------------
@@ -209,9 +212,15 @@ def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
 
 
 def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> dict:
+  """SR/SPL/NE/OS/TL/nDTW at the sim's success radius, with the evaluator's rollout
+  (`experiments.evaluation`: metrics only, no frames copied to the host)."""
+  from experiments import evaluation  # it imports this module
   ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
-  roll = pipeline.rollout_agent(ag, params, w, job.sim, key)
-  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
+  policy = evaluation.Policy('navid', 'agent', ag, params)
+  keys = jax.random.split(key, len(w.texts))
+  out, _, _ = evaluation.rollout(policy, w, job.sim, key, keys)
+  per = out['metrics'][evaluation.rkey(job.sim.success_radius)]
+  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in per.items()}
   return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
               ndtw=m['ndtw'], episodes=len(w.texts))
 
@@ -278,12 +287,12 @@ def run(job: Job, log=print) -> dict:
   step0, tokens = step, 0
   while step < tcfg.total_steps:
     idx, pos = next(it)
-    batch = build_batch(job, tok, tp, ds, idx, step)
+    batch, batch_tokens = build_batch(job, tok, tp, ds, idx, step)
     state, m = step_fn(state, batch)
     if not bool(m['finite']):
       raise FloatingPointError(f'non-finite loss or gradient at step {step} (loss {float(m["loss"])})')
     step += 1
-    tokens += int(np.sum(np.asarray(batch.meta.kind) != sequence.PAD))
+    tokens += batch_tokens
     if step % rc.log_every == 0 or step == 1:
       el = time.time() - t0
       eta = el / max(step - step0, 1) * (tcfg.total_steps - step)

@@ -69,7 +69,7 @@ def test_loss_falls_on_collected_data(runs):
   from navid_jax import sequence
   tp = sequence.Template.build(tok, job.model)
   ds = data.Dataset(os.path.join(a, 'data'))
-  batch = training.build_batch(job, tok, tp, ds, [0, 1], 0)
+  batch, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0)
   state = train_state.init_train_state(jax.random.key(0), job.model, job.train)
   step = train_state.jit_train_step(job.model, dataclasses.replace(job.train, total_steps=30, warmup_steps=1))
   losses = []
