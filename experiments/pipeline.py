@@ -8,7 +8,8 @@ Axis legend: B worlds, T primitive steps (sim max_steps), H = W image size, Wp w
 - `collect_oracle(...)`: one `lax.scan` over T of vmapped env + expert -> frames, primitives.
 - `rollout_agent(...)`: one `lax.scan` over T of the incremental agent and the vmapped env,
   with the expert's action executed with probability beta at each query (DAgger), every
-  visited query state labelled with the expert's merged action; also evaluation (beta=0).
+  visited query state labelled with the expert's merged action (DAgger; evaluation uses
+  `experiments.evaluation.rollout`, which returns metrics without the frames).
 - `trajectory_branches` / `make_packs`: trajectories -> packed training sequences.
 """
 from __future__ import annotations
