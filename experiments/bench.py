@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m experiments.bench {model,sim,agent} [flags]`.
+"""Benchmarks: `python -m experiments.bench {model,sim,agent,train,dagger,serve,memory} [flags]`.
 
 Each prints a table naming the device and writes JSON; the logic lives in the packages.
 """
@@ -12,6 +12,9 @@ _TARGETS = {
     'sim': 'sim.benchmark',
     'agent': 'navid_jax.bench_agent',
     'train': 'navid_jax.bench_train',
+    'dagger': 'experiments.bench_dagger',
+    'serve': 'experiments.bench_serve',
+    'memory': 'navid_jax.bench_memory',
 }
 
 

@@ -1,6 +1,7 @@
-"""DAgger on a trained run: `python -m experiments.dagger [--preset tiny] [--run-dir DIR]
-[--rounds N] [--episodes-per-round N] [--beta 0.75] [--beta-decay 0.5] [--steps-per-round N]
-[--set section.field=value ...]`.
+"""DAgger on a trained run: `python -m experiments.dagger [--preset tiny|small|base] [--run-dir DIR]
+[--rounds N] [--episodes-per-round N] [--beta B] [--beta-decay D] [--steps-per-round N]
+[--set section.field=value ...]`. The preset sets both the DAgger rounds
+(`dagger_loop.DAGGER_PRESETS`; tiny: 2 rounds of 16 episodes, 50 steps each) and the job.
 
 Train first (`python -m experiments.train` on the same run directory); each round adds
 expert-labelled samples from the agent's own visits, trains on, and evaluates. Resumable.
@@ -8,6 +9,7 @@ expert-labelled samples from the agent's own visits, trains on, and evaluates. R
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from experiments import dagger_loop, enable_compile_cache, train
@@ -16,16 +18,16 @@ from experiments import dagger_loop, enable_compile_cache, train
 def main(argv: list[str]) -> None:
   p = argparse.ArgumentParser(prog='python -m experiments.dagger', description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  d = dagger_loop.DaggerConfig()
-  p.add_argument('--rounds', type=int, default=d.rounds)
-  p.add_argument('--episodes-per-round', type=int, default=d.episodes_per_round)
-  p.add_argument('--beta', type=float, default=d.beta)
-  p.add_argument('--beta-decay', type=float, default=d.beta_decay)
-  p.add_argument('--steps-per-round', type=int, default=d.steps_per_round)
+  p.add_argument('--preset', default='tiny', choices=sorted(dagger_loop.DAGGER_PRESETS),
+                  help='DAgger and training preset (default tiny; the flags below override it)')
+  for name, tp in (('rounds', int), ('episodes-per-round', int), ('beta', float), ('beta-decay', float),
+                   ('steps-per-round', int)):
+    p.add_argument(f'--{name}', type=tp, default=None)
   a, rest = p.parse_known_args(argv)
-  job = train.parse(rest)
+  job = train.parse(rest + ['--preset', a.preset])
   enable_compile_cache()
-  dc = dagger_loop.DaggerConfig(a.rounds, a.episodes_per_round, a.beta, a.beta_decay, a.steps_per_round)
+  given = {k: v for k, v in vars(a).items() if k != 'preset' and v is not None}
+  dc = dataclasses.replace(dagger_loop.DAGGER_PRESETS[a.preset], **given)
   try:
     records = dagger_loop.run(job, dc, log=lambda s: print(s, flush=True))
   except FileNotFoundError as e:

@@ -9,6 +9,8 @@ the next unreached waypoint. The samples join the dataset (aggregation, shards
 `steps_per_round` more steps, and the round ends with an evaluation on val_unseen
 (`training.run`). Progress lives in run_dir/dagger.json (atomic), so a killed round
 restarts cleanly: committed shards are skipped, training resumes from its checkpoint.
+Each finished round also appends dagger/* scalars (SR, SPL, NE, OS, beta, samples) to a
+TensorBoard event file in the run directory, beside training's train/* and eval/*.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import numpy as np
 
 from experiments import pipeline, training
 from navid_jax import agent as agent_lib
-from navid_jax import data, train_state
+from navid_jax import data, tblog, train_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +40,16 @@ class DaggerConfig:
       raise ValueError(f'rounds, episodes_per_round must be >= 1 and steps_per_round >= 0, got {self}')
     if not (0 <= self.beta <= 1 and 0 <= self.beta_decay <= 1):
       raise ValueError(f'beta {self.beta} and beta_decay {self.beta_decay} must lie in [0, 1]')
+
+
+DAGGER_PRESETS = {
+    'tiny': DaggerConfig(),
+    # One H100, one ~9 min call after `train --preset small`: 2 rounds of 256 episodes.
+    'small': DaggerConfig(rounds=2, episodes_per_round=256, steps_per_round=250),
+    'base': DaggerConfig(rounds=3, episodes_per_round=512, steps_per_round=1000),
+}
+
+DAGGER_SCALARS = ('round', 'beta', 'samples_added', 'dataset_samples', 'sr', 'spl', 'ne', 'os')
 
 
 def _write_json_atomic(path: str, obj) -> None:
@@ -115,6 +127,8 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
                train_steps=rjob.train.total_steps, **{k: result[k] for k in ('sr', 'spl', 'ne', 'os')})
     records.append(rec)
     _write_json_atomic(os.path.join(job.run_dir, 'dagger.json'), {'rounds': records})
+    with tblog.EventWriter(job.run_dir, '.dagger') as tb:  # per round, at its last training step
+      tb.scalars(rec['train_steps'], {f'dagger/{k}': float(rec[k]) for k in DAGGER_SCALARS})
     with open(os.path.join(job.run_dir, 'dagger.md'), 'w') as f:
       f.write(format_table(records))
     log(f'round {r} done: ' + ' '.join(f'{k} {v:.3g}' if isinstance(v, float) else f'{k} {v}'

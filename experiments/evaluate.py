@@ -1,13 +1,18 @@
 """Evaluate a NaVid checkpoint or a baseline: `python -m experiments.evaluate
-(--run-dir DIR [--checkpoint best|latest|STEP] | --baseline random|forward|expert)
-[--preset tiny] [--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N]
-[--seed S] [--out DIR] [--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy]`.
+(--run-dir DIR [--checkpoint best|latest|STEP] [--summaries N] | --baseline random|forward|expert
+| --baseline seq2seq-rgb --run-dir DIR [--checkpoint ...]) [--preset tiny]
+[--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N] [--seed S] [--out DIR]
+[--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy]`.
 
 Runs N episodes per split batched on the device (step cap and forced stop at the sim
 config's max_steps), reports TL, NE, OS, SR, SPL, nDTW, SDTW at success radii 1 m and 3 m,
 the share of valid action outputs and the seconds per step, and writes results.json,
 results.md, episodes.jsonl, media/ (GIF + top-down map of the first K episodes per split)
-and report.html under --out. The logic lives in `experiments/evaluation.py`.
+and report.html under --out. seq2seq-rgb is the RGB-Seq2Seq baseline of a run directory
+written by `python -m experiments.train_seq2seq`. --summaries N (NaVid runs): for episodes
+0..N-1 of each route split, the instruction the model writes for the expert's trajectory
+beside the reference, with corpus BLEU-4 and the share of the route's landmarks it names.
+The logic lives in `experiments/evaluation.py`.
 A missing or unreadable run directory or checkpoint prints the reason and exits 2.
 """
 from __future__ import annotations
@@ -21,9 +26,9 @@ from experiments import evaluation, training
 def parse(argv: list[str]) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog='python -m experiments.evaluate', description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  what = p.add_mutually_exclusive_group(required=True)
-  what.add_argument('--run-dir', help='training run directory (checkpoints/, tokenizer, config)')
-  what.add_argument('--baseline', choices=evaluation.BASELINES)
+  p.add_argument('--run-dir', help='training run directory (checkpoints/, tokenizer, config); with '
+                 '--baseline seq2seq-rgb, its train_seq2seq run directory')
+  p.add_argument('--baseline', choices=evaluation.BASELINES)
   p.add_argument('--checkpoint', default='best', help="'best' (by SPL), 'latest' or a step number")
   p.add_argument('--preset', default=None, choices=sorted(training.SIM_PRESET),
                  help='sim preset; default: tiny for baselines, by image size for a run')
@@ -36,17 +41,31 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--batch-size', type=int, default=64, help='worlds per device batch')
   p.add_argument('--decode', default='candidates', choices=('candidates', 'greedy'))
   p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
+  p.add_argument('--summaries', type=int, default=0,
+                 help='NaVid runs: episodes per route split whose expert trajectory the model describes')
   return p.parse_args(argv)
 
 
 def main(argv: list[str]) -> int:
   a = parse(argv)
-  for name in ('episodes', 'batch_size'):
-    if getattr(a, name) < 1:
-      print(f'error: --{name.replace("_", "-")} must be >= 1, got {getattr(a, name)}', file=sys.stderr)
-      return 2
+  problems = [f'--{n.replace("_", "-")} must be >= 1, got {getattr(a, n)}' for n in ('episodes', 'batch_size')
+              if getattr(a, n) < 1]
+  if a.run_dir is None and a.baseline is None:
+    problems.append('give --run-dir DIR (a NaVid run) or --baseline NAME')
+  elif a.baseline in evaluation.TRAINED_BASELINES and a.run_dir is None:
+    problems.append(f'--baseline {a.baseline} needs --run-dir DIR, its run directory '
+                    f'(python -m experiments.train_seq2seq --run-dir DIR)')
+  elif a.baseline is not None and a.baseline not in evaluation.TRAINED_BASELINES and a.run_dir is not None:
+    problems.append(f'--baseline {a.baseline} takes no --run-dir (got {a.run_dir!r})')
+  if a.summaries < 0 or (a.summaries and a.baseline is not None):
+    problems.append(f'--summaries {a.summaries}: expected 0, or N >= 1 with a NaVid --run-dir and no --baseline')
+  if problems:
+    print('error: ' + '; '.join(problems), file=sys.stderr)
+    return 2
   try:  # the user's inputs: run directory, checkpoint, preset, step cap
-    if a.run_dir is not None:
+    if a.baseline in evaluation.TRAINED_BASELINES:
+      policy, scfg = evaluation.load_seq2seq(a.run_dir, a.checkpoint, a.preset, a.max_steps)
+    elif a.run_dir is not None:
       policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode)
     else:
       policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob)
@@ -58,7 +77,7 @@ def main(argv: list[str]) -> int:
   print(f'NaVid-JAX evaluation: {policy.name} on {a.splits}, {a.episodes} episodes each, '
         f'step cap {scfg.max_steps} -> {out}', flush=True)
   results = evaluation.run_evaluation(policy, scfg, out, a.splits, a.episodes, a.seed, a.videos,
-                                      a.batch_size, log=lambda s: print(s, flush=True))
+                                      a.batch_size, log=lambda s: print(s, flush=True), summaries=a.summaries)
   print(evaluation.markdown_table(results))
   return 0
 

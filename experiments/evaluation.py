@@ -13,6 +13,9 @@ What acts (`Policy.kind`):
            depend on the batch it runs in.
   forward  FORWARD at every step.
   expert   the oracle (`sim.expert`, as in `pipeline.collect_oracle`): the upper bound.
+  seq2seq  'seq2seq-rgb', the paper's RGB-Seq2Seq (`navid_jax.seq2seq`) from its run
+           directory (`load_seq2seq`, trained by `python -m experiments.train_seq2seq`):
+           argmax over 4 primitives each step, its GRU state carried through the scan.
 Every policy runs under the same rules: one `lax.scan` of T steps; at step T-1 the
 action is forced to STOP (the agent's own step-cap rule, applied to the baselines too,
 so an episode that reaches the cap counts as stopped where it stands, as in NaVid's
@@ -28,6 +31,13 @@ An episode the env rejects (state.error: an invalid sample) is recorded with err
 and left out of the means (`sampler_failures`; pipeline.worlds already skips such samples).
 Determinism: numbers depend only on (policy, split, episodes, seed, sim config, batch
 size); timings are the only fields that differ between runs.
+
+Trajectory summaries (`--summaries N`, the paper's instruction reasoning, NaVid runs only):
+for episodes 0..N-1 of a split, the expert's trajectory (`pipeline.collect_oracle`, the
+frames training's reasoning branch sees) is described by the model under REASON_PROMPT
+(`describe_trajectories`: greedy, KV cache), beside the reference instruction: corpus
+BLEU-4 (`navid_jax.bleu`) and the share of the reference route's landmarks
+(`sim.instructions.named_objects`) the text names (by category; and with its colour).
 """
 from __future__ import annotations
 
@@ -43,19 +53,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import pipeline, training
-from navid_jax import actions, train_state
+from navid_jax import actions, bleu, llm, model, sequence, train_state
 from navid_jax import agent as agent_lib
+from navid_jax import seq2seq as s2s_lib
 from navid_jax.config import NaVidConfig
 from sim import config as sim_config
 from sim import env as env_lib
 from sim import episodes as ep_lib
+from sim import instructions as instr_lib
 from sim import metrics as metrics_lib
+from sim import scenes as scenes_lib
 from sim.config import SimConfig
 
 SPLITS = ('val_seen', 'val_unseen', 'val_unseen_rxr', 'objectnav')
 RADII = (1.0, 3.0)
-BASELINES = ('random', 'forward', 'expert')
-NOT_IMPLEMENTED = ('seq2seq-rgb',)   # the paper's RGB-Seq2Seq baseline: not built yet
+BASELINES = ('random', 'forward', 'expert', 'seq2seq-rgb')
+TRAINED_BASELINES = ('seq2seq-rgb',)   # need their run directory (`load_seq2seq`)
+SUMMARY_SPLITS = ('val_seen', 'val_unseen', 'val_unseen_rxr')   # objectnav's is a template, not a route
 PRIMITIVE_NAMES = {sim_config.STOP: 'stop', sim_config.FORWARD: 'forward',
                    sim_config.LEFT: 'turn left', sim_config.RIGHT: 'turn right'}
 
@@ -78,9 +92,11 @@ class Policy:
 
 
 def baseline_policy(name: str, stop_prob: float = 0.01) -> Policy:
-  """A baseline by name (`BASELINES`); stop_prob is the random baseline's per-step STOP chance."""
-  if name in NOT_IMPLEMENTED:
-    raise ValueError(f'baseline {name!r} is not implemented yet; available: {BASELINES}')
+  """A baseline by name (`BASELINES`, but not the trained ones: `load_seq2seq`); stop_prob is
+  the random baseline's per-step STOP chance."""
+  if name in TRAINED_BASELINES:
+    raise ValueError(f'baseline {name!r} is a trained policy: load it from its run directory '
+                     f'(load_seq2seq; CLI: --baseline {name} --run-dir DIR)')
   if name not in BASELINES:
     raise ValueError(f'unknown baseline {name!r}; expected one of {BASELINES}')
   if not 0.0 <= stop_prob <= 1.0:
@@ -94,13 +110,14 @@ def sim_config_for(model_cfg: NaVidConfig | None, preset: str | None, max_steps:
   """The sim config to evaluate in: `preset` (training.SIM_PRESET key) or, if None, the sim
   preset whose image size is the model's ('tiny' without a model, for baselines);
   max_steps overrides the step cap."""
-  size = None if model_cfg is None else model_cfg.vision.image_size
+  size = None if model_cfg is None else (
+      model_cfg.image_size if isinstance(model_cfg, s2s_lib.Seq2SeqConfig) else model_cfg.vision.image_size)
   if preset is None and size is None:
     preset = 'tiny'
   if preset is None:
     names = [n for n, c in sim_config.PRESETS.items() if c.image_size == size]
     if not names:
-      raise ValueError(f'no sim preset renders {size} px frames (model vision.image_size); '
+      raise ValueError(f'no sim preset renders {size} px frames (the model image size); '
                        f'sim presets: { {n: c.image_size for n, c in sim_config.PRESETS.items()} }')
     scfg = sim_config.PRESETS[names[0]]
   else:
@@ -113,15 +130,15 @@ def sim_config_for(model_cfg: NaVidConfig | None, preset: str | None, max_steps:
     scfg = dataclasses.replace(scfg, max_steps=int(max_steps))
   if size is not None and scfg.image_size != size:
     raise ValueError(f'sim renders {scfg.image_size} px frames but the model expects {size} px '
-                     f'(vision.image_size); pick the --preset the model was trained with')
+                     f'(its image size); pick the --preset the model was trained with')
   return scfg
 
 
-def resolve_step(run_dir: str, checkpoint: str | int) -> int:
+def resolve_step(run_dir: str, checkpoint: str | int, writer: str = 'python -m experiments.train') -> int:
   """'best' | 'latest' | a step number -> a committed step of run_dir (clear errors)."""
   path = os.path.abspath(os.fspath(run_dir))
   ckpts = os.path.join(path, train_state.CKPT_SUBDIR)
-  want = f'{ckpts}/<step>/ written by python -m experiments.train'
+  want = f'{ckpts}/<step>/ written by {writer}'
   if not os.path.isdir(path):
     raise FileNotFoundError(f'run directory {path!r} does not exist; expected a training run '
                             f'directory holding {want}')
@@ -150,12 +167,29 @@ def resolve_step(run_dir: str, checkpoint: str | int) -> int:
   return s
 
 
+def _restore_params(path: str, step: int, template, where: str):
+  """Params of a committed step (ValueError naming `where` if unreadable or non-finite)."""
+  try:
+    state, _ = train_state.restore(path, step, template)
+  except Exception as e:
+    raise ValueError(f'{where}: state could not be restored ({type(e).__name__}: {str(e)[:300]}); '
+                     f'expected an orbax TrainState of its saved config') from e
+  bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state.params)
+         if not np.all(np.isfinite(x))]
+  if bad:
+    raise ValueError(f'{where}: non-finite parameters in {bad[:4]}; expected finite weights')
+  return jax.device_put(state.params)
+
+
 def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
                max_steps: int | None = None, decode: str = 'candidates') -> tuple[Policy, SimConfig]:
   """(agent Policy, sim config) from a run directory: the checkpoint's params, its saved
   model config and tokenizer. Missing pieces raise FileNotFoundError, unreadable or
   mismatched ones ValueError, each naming the path and what was expected."""
   path = os.path.abspath(os.fspath(run_dir))
+  if os.path.exists(os.path.join(path, s2s_lib.RUN_FILE)):
+    raise ValueError(f'{path!r} is a seq2seq-rgb run directory ({s2s_lib.RUN_FILE}); evaluate it with '
+                     f'--baseline seq2seq-rgb --run-dir {path} (load_seq2seq)')
   step = resolve_step(path, checkpoint)
   where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
   try:
@@ -167,18 +201,45 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
     raise ValueError(f'{where}: saved config or tokenizer unreadable ({type(e).__name__}: '
                      f'{str(e)[:300]}); expected the JSON items written by train_state.save') from e
   scfg = sim_config_for(mcfg, preset, max_steps)
-  try:
-    state, _ = train_state.restore(path, step, train_state.abstract_train_state(mcfg, tcfg))
-  except Exception as e:
-    raise ValueError(f'{where}: state could not be restored ({type(e).__name__}: {str(e)[:300]}); '
-                     f'expected an orbax TrainState of its saved config') from e
-  bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state.params)
-         if not np.all(np.isfinite(x))]
-  if bad:
-    raise ValueError(f'{where}: non-finite parameters in {bad[:4]}; expected finite weights')
+  params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
   ag = agent_lib.Agent(mcfg, tok, agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps))
-  return Policy(f'navid@{step}', 'agent', ag, jax.device_put(state.params),
+  return Policy(f'navid@{step}', 'agent', ag, params,
                 source=dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)), scfg
+
+
+def seq2seq_policy(cfg: s2s_lib.Seq2SeqConfig, tok, params, source: dict | None = None) -> Policy:
+  """The seq2seq-rgb Policy of params (training's evaluations and `load_seq2seq`)."""
+  return Policy(f'seq2seq-rgb@{(source or {}).get("step", "?")}', 'seq2seq', s2s_lib.Seq2SeqAgent(cfg, tok),
+                params, source=dict(baseline='seq2seq-rgb', **(source or {})))
+
+
+def load_seq2seq(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
+                 max_steps: int | None = None) -> tuple[Policy, SimConfig]:
+  """(seq2seq-rgb Policy, sim config) from a `python -m experiments.train_seq2seq` run
+  directory: its seq2seq.json configs, the checkpoint's params and tokenizer. Errors as
+  `load_agent`."""
+  path = os.path.abspath(os.fspath(run_dir))
+  writer = 'python -m experiments.train_seq2seq'
+  marker = os.path.join(path, s2s_lib.RUN_FILE)
+  if os.path.isdir(path) and not os.path.exists(marker):
+    raise FileNotFoundError(f'{marker!r} does not exist: {path!r} is not a seq2seq-rgb run directory; '
+                            f'expected one written by {writer} --run-dir DIR')
+  step = resolve_step(path, checkpoint, writer)
+  where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
+  try:
+    with open(marker, encoding='utf-8') as f:
+      blob = json.load(f)
+    cfg = train_state.config_from_dict(s2s_lib.Seq2SeqConfig, blob['model'])
+    tcfg = train_state.config_from_dict(train_state.TrainConfig, blob['train'])
+    tok = train_state.load_tokenizer(path, step)
+  except FileNotFoundError:
+    raise
+  except Exception as e:
+    raise ValueError(f'{marker!r} or the tokenizer of {where} unreadable ({type(e).__name__}: {str(e)[:300]}); '
+                     f'expected the JSON written by {writer}') from e
+  scfg = sim_config_for(cfg, preset, max_steps)
+  params = _restore_params(path, step, s2s_lib.abstract_train_state(cfg, tcfg), where)
+  return seq2seq_policy(cfg, tok, params, dict(run_dir=path, step=step, checkpoint=str(checkpoint))), scfg
 
 
 # ---- the batched rollout ---------------------------------------------------------------
@@ -212,6 +273,10 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int)
         frame = observe(state)
         ast, prim, info = agent.act_fn(params, ast, frame, jax.random.fold_in(key, t))
         queried, invalid, act = info.queried, info.invalid, info.action
+      elif kind == 'seq2seq':
+        frame = observe(state)
+        ast, prim, _ = agent.act_fn(params, ast, frame)
+        queried = jnp.ones((b,), bool)   # every step is one decision of the policy
       elif kind == 'expert':
         prim, idx = expert(occ, fields, eps, state.pose, idx)
       elif kind == 'forward':
@@ -250,6 +315,8 @@ def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array,
   if policy.kind == 'agent':
     ag = policy.agent
     ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts])
+  elif policy.kind == 'seq2seq':
+    ast = policy.agent.reset(policy.params, policy.agent.encode(w.texts))
   fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec))
   args = (policy.params, w.scenes, w.episodes, ast, key, keys_B)
   ck = (fn, len(w.texts))
@@ -260,6 +327,15 @@ def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array,
   out = jax.block_until_ready(_COMPILED[ck](*args))
   t2 = time.perf_counter()
   return jax.device_get(out), t1 - t0, t2 - t1
+
+
+def policy_metrics(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array) -> dict:
+  """Mean SR/SPL/NE/OS/TL/nDTW at the sim's success radius of one `rollout` batch (the
+  evaluations during training; no frames copied to the host)."""
+  out, _, _ = rollout(policy, w, scfg, key, jax.random.split(key, len(w.texts)))
+  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in out['metrics'][rkey(scfg.success_radius)].items()}
+  return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'], ndtw=m['ndtw'],
+              episodes=len(w.texts))
 
 
 def evaluate_split(policy: Policy, split: str, episodes: int, scfg: SimConfig, seed: int = 0,
@@ -344,18 +420,150 @@ def summarize(policy: Policy, res: dict) -> dict:
               mean_steps=float(np.mean([r['steps'] for r in recs])), **res['timing'])
 
 
+# ---- trajectory summaries (instruction reasoning) ---------------------------------------
+
+def reasoning_meta(tp: sequence.Template, tok, lengths, f_pad: int, max_answer: int
+                   ) -> tuple[sequence.TokenMeta, np.ndarray]:
+  """One packed sequence per trajectory of lengths[b] frames, as training's reasoning branch
+  (`pipeline.trajectory_branches`): history frames 0..n-2, current frame n-1, REASON_PROMPT,
+  then max_answer answer slots that decoding fills; all padded to the longest possible
+  (f_pad frames). Returns (meta [B,S], index of each first answer slot i32[B])."""
+  prompt = tp.text_prompt(tok, sequence.REASON_PROMPT)
+  length = sequence.packed_length(tp, [(f_pad - 1, len(prompt), max_answer)])
+  metas, a0 = [], []
+  for b, n in enumerate(lengths):
+    if not 1 <= int(n) <= f_pad:
+      raise ValueError(f'trajectory {b} has length {int(n)}; expected 1..{f_pad} (its frames)')
+    last = int(n) - 1
+    metas.append(sequence.pack_trajectory(tp, [(last, prompt, [tp.pad_id] * max_answer)], length))
+    a0.append(tp.hist_pos(last) + tp.branch_len(len(prompt), 0))
+  return sequence.stack(metas), np.asarray(a0, np.int32)
+
+
+@functools.lru_cache(maxsize=None)
+def _describe_fn(cfg: NaVidConfig, max_answer: int, eos: int, pad: int, vocab: int):
+  """jit of run(params, meta, frames, ids, msk, a0) -> greedy answer ids i32[B,max_answer]."""
+  dt, c = cfg.compute_dtype, cfg.history_capacity
+
+  def run(params, meta, frames, ids, msk, a0):
+    hist, cur = model.encode_episode(params, cfg, frames, ids, msk)
+    emb = model.sequence_embeds(params, cfg, meta, hist, cur)
+    b, n = meta.ids.shape
+    write = jnp.where(meta.kind != sequence.PAD, jnp.arange(n)[None], -1)
+    cache = llm.init_cache(cfg.llm, b, n, dt)
+    # Prefill: every token, the answer slots' placeholders too (no earlier token sees them).
+    _, hidden, cache = llm.forward(params['llm'], cfg.llm, emb, meta.pos, sequence.attention_mask(meta, meta, c),
+                                   cache, write, dtype=dt, return_logits=False)
+    lg = llm.logits_from_hidden(params['llm'], cfg.llm, jnp.take_along_axis(hidden, (a0 - 1)[:, None, None], 1))
+
+    def body(carry, i):
+      cache, lg, ended = carry
+      lg = jnp.where(jnp.arange(lg.shape[-1]) < vocab, lg, -jnp.inf)   # real ids only
+      tok = jnp.where(ended, pad, jnp.argmax(lg, -1).astype(jnp.int32))
+      slot = (a0 + i)[:, None]
+      q = sequence.TokenMeta(*[jnp.take_along_axis(jnp.asarray(x), slot, 1) for x in meta])
+      # The token overwrites its placeholder's keys/values, then attends (mask: meta's rules).
+      _, h, cache = llm.forward(params['llm'], cfg.llm, llm.embed(params['llm'], tok[:, None], dt), q.pos,
+                                sequence.attention_mask(q, meta, c), cache, slot, dtype=dt, return_logits=False)
+      return (cache, llm.logits_from_hidden(params['llm'], cfg.llm, h)[:, 0], ended | (tok == eos)), tok
+
+    _, toks = jax.lax.scan(body, (cache, lg[:, 0], jnp.zeros((b,), bool)), jnp.arange(max_answer))
+    return toks.T
+  return jax.jit(run)
+
+
+def describe_trajectories(params, cfg: NaVidConfig, tok, frames_BFHW3: np.ndarray, lengths_B,
+                          max_answer: int | None = None, qformer_text: str = sequence.REASON_PROMPT
+                          ) -> tuple[list[str], np.ndarray]:
+  """The NaVid model's instruction for each trajectory (frames uint8 [B,F,H,W,3], the first
+  lengths[b] real): greedy decoding under REASON_PROMPT with a KV cache, at most max_answer
+  tokens (default 4 x max_answer_len, where training cuts its answers). The Q-Former reads
+  `qformer_text` (the prompt: the reference instruction is what is to be written).
+  Returns (texts, answer ids i32[B,max_answer], pad after </s>)."""
+  tp = sequence.Template.build(tok, cfg)
+  la = int(max_answer or 4 * cfg.max_answer_len)
+  frames = np.asarray(frames_BFHW3)
+  b, f = frames.shape[:2]
+  meta, a0 = reasoning_meta(tp, tok, lengths_B, f, la)
+  if int(meta.pos.max()) >= cfg.llm.max_len:
+    raise ValueError(f'{f} frames need positions up to {int(meta.pos.max())}, beyond llm.max_len={cfg.llm.max_len}')
+  ins = tok.encode_instruction(qformer_text, cfg.max_instruction_len)
+  ids = np.zeros((b, cfg.max_instruction_len), np.int32)
+  ids[:, :len(ins)] = ins
+  msk = np.arange(cfg.max_instruction_len)[None].repeat(b, 0) < len(ins)
+  fn = _describe_fn(cfg, la, tp.eos_id, tp.pad_id, tok.vocab_size)
+  toks = np.asarray(fn(params, jax.tree.map(jnp.asarray, meta), jnp.asarray(frames), ids, msk, a0))
+  texts = []
+  for row in toks.tolist():
+    row = row[:row.index(tp.eos_id)] if tp.eos_id in row else row
+    texts.append(tok.decode(row).strip())
+  return texts, toks
+
+
+def route_landmarks(scene, episode) -> list[tuple[str, str]]:
+  """(colour, category) of each landmark the reference route names (passed objects, then
+  the goal; `sim.instructions.named_objects`), each once."""
+  out: list[tuple[str, str]] = []
+  for o in instr_lib.named_objects(scene, episode):
+    name = (scenes_lib.COLOUR_NAMES[int(scene.obj_colour[o])], scenes_lib.CATEGORIES[int(scene.obj_category[o])])
+    if name not in out:
+      out.append(name)
+  return out
+
+
+def landmarks_named(text: str, landmarks: list[tuple[str, str]]) -> tuple[list[bool], list[bool]]:
+  """Per landmark: does the text name its category, and 'colour category' as a phrase
+  (whole words, case-insensitive)?"""
+  words = f' {" ".join(bleu.tokenize(text))} '
+  has = lambda phrase: f' {" ".join(bleu.tokenize(phrase))} ' in words
+  return [has(cat) for _, cat in landmarks], [has(f'{col} {cat}') for col, cat in landmarks]
+
+
+def trajectory_summaries(policy: Policy, split: str, n: int, scfg: SimConfig, seed: int = 0) -> dict:
+  """The agent's instructions for the expert trajectories of episodes 0..n-1 of `split`:
+  corpus BLEU-4 against the reference instructions, the share of route landmarks named
+  (by category, and with colour), and per-episode entries."""
+  if policy.kind != 'agent':
+    raise ValueError(f'trajectory summaries need a NaVid agent (--run-dir), not the {policy.kind!r} policy')
+  if n < 1:
+    raise ValueError(f'summaries must be >= 1 episodes, got {n}')
+  w = pipeline.worlds(split, list(range(n)), scfg, seed)
+  d = pipeline.collect_oracle(w, scfg)
+  ag = policy.agent
+  texts, _ = describe_trajectories(policy.params, ag.cfg, ag.tok, d['frames'], d['lengths'])
+  s_np, e_np = jax.device_get((w.scenes, w.episodes))
+  entries = []
+  for b in range(n):
+    lms = route_landmarks(type(s_np)(*(x[b] for x in s_np)), type(e_np)(*(x[b] for x in e_np)))
+    cat, col = landmarks_named(texts[b], lms)
+    entries.append(dict(episode_id=f'{split}:{b}', reference=w.texts[b], generated=texts[b],
+                        expert_steps=int(d['lengths'][b]),
+                        bleu4=bleu.sentence_bleu([bleu.tokenize(w.texts[b])], bleu.tokenize(texts[b])),
+                        landmarks=[f'{c} {k}' for c, k in lms], named=cat, named_with_colour=col))
+  total = sum(len(e['landmarks']) for e in entries)
+  share = lambda key: (sum(sum(e[key]) for e in entries) / total) if total else None
+  return dict(episodes=n, bleu4=bleu.corpus_bleu([[bleu.tokenize(e['reference'])] for e in entries],
+                                                 [bleu.tokenize(e['generated']) for e in entries]),
+              landmarks=total, landmark_share=share('named'), landmark_share_with_colour=share('named_with_colour'),
+              entries=entries)
+
+
 def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS, episodes: int = 8,
                    seed: int = 0, videos: int = 2, batch_size: int = 64,
-                   log: Callable[[str], None] = print) -> dict:
+                   log: Callable[[str], None] = print, summaries: int = 0) -> dict:
   """Evaluate `policy` on each split and write results.json, results.md, episodes.jsonl,
-  media/ and report.html under out_dir. Returns the results dict (as in results.json)."""
+  media/ and report.html under out_dir; with `summaries` > 0 (a NaVid agent), trajectory
+  summaries of that many episodes of each split in SUMMARY_SPLITS. Returns the results dict
+  (as in results.json)."""
   for s in splits:
     if s not in SPLITS:
       raise ValueError(f'unknown evaluation split {s!r}; expected some of {SPLITS}')
+  if summaries < 0 or (summaries and policy.kind != 'agent'):
+    raise ValueError(f'summaries={summaries}: expected 0, or >= 1 with a NaVid agent (not {policy.kind!r})')
   os.makedirs(out_dir, exist_ok=True)
   results = dict(policy=policy.name, kind=policy.kind, source=policy.source, seed=seed, episodes=episodes,
                  max_steps=scfg.max_steps, radii=list(RADII), sim=dataclasses.asdict(scfg),
-                 missing_baselines=list(NOT_IMPLEMENTED), splits={})
+                 splits={}, summaries={})
   records, media = [], {}
   for s in splits:
     res = evaluate_split(policy, s, episodes, scfg, seed, batch_size, videos)
@@ -369,6 +577,11 @@ def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS,
     log(f'{policy.name} {s}: ' + '  '.join(f'r={r} SR {100 * m["success"]:.1f} SPL {100 * m["spl"]:.1f}'
                                            for r, m in a.items())
         + f'  ({res["timing"]["rollout_s"]:.1f}s rollout, {res["timing"]["compile_s"]:.1f}s compile)')
+    if summaries and s in SUMMARY_SPLITS:
+      sm = results['summaries'][s] = trajectory_summaries(policy, s, summaries, scfg, seed)
+      log(f'{policy.name} {s} summaries: BLEU-4 {100 * sm["bleu4"]:.1f}, landmarks named '
+          + ('n/a' if sm['landmark_share'] is None else f'{100 * sm["landmark_share"]:.1f}%')
+          + f' of {sm["landmarks"]} ({sm["episodes"]} expert trajectories)')
   write_results(out_dir, results, records, media)
   return results
 
@@ -391,8 +604,20 @@ def markdown_table(results: dict) -> str:
                    + f' | {100 * summ["valid_action_share"]:.1f} | {summ["sec_per_episode_step"]:.2e} |')
   lines += ['', 's/step: wall time of the compiled batched rollout / (step cap x episodes), '
             'compile excluded; valid actions: share of agent answers that parse (greedy decoding; '
-            '100% by construction for candidate scoring and the baselines).',
-            f'Missing baselines: {", ".join(results["missing_baselines"]) or "none"}.']
+            '100% by construction for candidate scoring and the baselines).']
+  if results.get('summaries'):
+    lines += ['', '## Trajectory summaries (instruction reasoning on expert trajectories)', '',
+              '| split | episodes | BLEU-4 | landmarks | named (%) | named with colour (%) |',
+              '| --- | --- | --- | --- | --- | --- |']
+    pct = lambda v: 'n/a' if v is None else f'{100 * v:.1f}'
+    for s, sm in results['summaries'].items():
+      lines.append(f'| {s} | {sm["episodes"]} | {100 * sm["bleu4"]:.2f} | {sm["landmarks"]} | '
+                   f'{pct(sm["landmark_share"])} | {pct(sm["landmark_share_with_colour"])} |')
+    lines += ['', 'BLEU-4: corpus BLEU (Papineni, no smoothing) of the generated instructions against the '
+              'references, x100. Examples (first episode per split):', '']
+    for s, sm in results['summaries'].items():
+      e = sm['entries'][0]
+      lines += [f'- {e["episode_id"]} reference: {e["reference"]}', f'  generated: {e["generated"] or "(empty)"}']
   return '\n'.join(lines) + '\n'
 
 
@@ -415,7 +640,8 @@ def _gif(frames_THW3: np.ndarray, instruction: str, labels: list[str], path: str
     for i, line in enumerate(lines):
       d.text((4, top + size + 4 + 12 * i), line, fill=(255, 255, 255), font=font)
     imgs.append(canvas)
-  imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=150, loop=0)
+  _write_atomic(path, lambda tmp: imgs[0].save(tmp, format='GIF', save_all=True, append_images=imgs[1:],
+                                                duration=150, loop=0))
 
 
 def _map(scene, ep, rec: dict, scfg: SimConfig, path: str, px_per_m: float = 40.0) -> None:
@@ -434,7 +660,7 @@ def _map(scene, ep, rec: dict, scfg: SimConfig, path: str, px_per_m: float = 40.
   r = RADII[0] * px_per_m
   d.ellipse([gx - r, gy - r, gx + r, gy + r], outline=(230, 0, 0), width=1)
   d.text((4, 4), 'start green, goal red, reference magenta, agent cyan', fill=(255, 255, 255))
-  img.save(path)
+  _write_atomic(path, lambda tmp: img.save(tmp, format='PNG'))
 
 
 def write_media(policy: Policy, scfg: SimConfig, res: dict, out_dir: str, videos: int) -> list[dict]:
@@ -484,17 +710,44 @@ def _html(results: dict, media: dict) -> str:
       parts.append(f'<div class="ep"><b>{esc(e["episode_id"])}</b>: SR {m["success"]:.0f}, SPL {m["spl"]:.2f}, '
                    f'NE {m["ne"]:.2f} m, {e["steps"]} steps<br><i>{esc(e["instruction"])}</i><br>'
                    f'<img src="{e["gif"]}" width="256"> <img src="{e["map"]}" width="280"></div>')
+  if results.get('summaries'):
+    parts.append('<h2>Trajectory summaries</h2><p>The instruction the model writes for the expert\'s '
+                 'trajectory (REASON_PROMPT, greedy) beside the reference; corpus BLEU-4 and the share of '
+                 'the route\'s landmarks named.</p>')
+    for s, sm in results['summaries'].items():
+      share = 'n/a' if sm['landmark_share'] is None else f'{100 * sm["landmark_share"]:.1f}%'
+      parts.append(f'<h3>{esc(s)}: BLEU-4 {100 * sm["bleu4"]:.2f}, landmarks named {share} of {sm["landmarks"]}'
+                   '</h3><table><tr><th>episode</th><th>reference</th><th>generated</th><th>BLEU-4</th>'
+                   '<th>landmarks named</th></tr>')
+      for e in sm['entries']:
+        named = ', '.join(f'{esc(l)} {"&#10003;" if ok else "&#10007;"}' for l, ok in zip(e['landmarks'], e['named']))
+        parts.append(f'<tr><td>{esc(e["episode_id"])}</td><td>{esc(e["reference"])}</td>'
+                     f'<td>{esc(e["generated"])}</td><td>{100 * e["bleu4"]:.1f}</td><td>{named}</td></tr>')
+      parts.append('</table>')
   return '\n'.join(parts) + '\n</body></html>\n'
 
 
+def _write_atomic(path: str, write: Callable[[str], None]) -> None:
+  """write(tmp) then rename over path: a reader sees the old file or the whole new one."""
+  tmp = f'{path}.tmp-{os.getpid()}'
+  try:
+    write(tmp)
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
+def _write_text(path: str, text: str) -> None:
+  def write(tmp):
+    with open(tmp, 'w', encoding='utf-8') as f:
+      f.write(text)
+  _write_atomic(path, write)
+
+
 def write_results(out_dir: str, results: dict, records: list[dict], media: dict) -> None:
-  """results.json, results.md, episodes.jsonl and report.html under out_dir."""
-  with open(os.path.join(out_dir, 'results.json'), 'w') as f:
-    json.dump(results, f, indent=1)
-  with open(os.path.join(out_dir, 'results.md'), 'w') as f:
-    f.write(markdown_table(results))
-  with open(os.path.join(out_dir, 'episodes.jsonl'), 'w') as f:
-    for r in records:
-      f.write(json.dumps(r) + '\n')
-  with open(os.path.join(out_dir, 'report.html'), 'w') as f:
-    f.write(_html(results, media))
+  """results.json, results.md, episodes.jsonl and report.html under out_dir (each atomically)."""
+  _write_text(os.path.join(out_dir, 'results.json'), json.dumps(results, indent=1))
+  _write_text(os.path.join(out_dir, 'results.md'), markdown_table(results))
+  _write_text(os.path.join(out_dir, 'episodes.jsonl'), ''.join(json.dumps(r) + '\n' for r in records))
+  _write_text(os.path.join(out_dir, 'report.html'), _html(results, media))

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, model, sequence
+from navid_jax import actions, model, sequence, sharding
 from navid_jax.config import NaVidConfig
 from sim import env as env_lib
 from sim import episodes as ep_lib
@@ -120,12 +120,43 @@ def _collect_fn(scfg: SimConfig):
   return jax.jit(run)
 
 
-def collect_oracle(w: Worlds, scfg: SimConfig) -> dict:
+def collect_oracle(w: Worlds, scfg: SimConfig, mesh=None) -> dict:
   """Expert trajectories: frames uint8[B,T,H,W,3], primitives i32[B,T], valid bool[B,T]
-  (steps before the episode ended, the STOP step included), lengths, metrics."""
-  frames, prims, valid, metrics = _collect_fn(scfg)(w.scenes, w.episodes)
-  frames, prims, valid, metrics = jax.device_get((frames, prims, valid, metrics))
-  return dict(frames=frames, primitives=prims, valid=valid, lengths=valid.sum(1), metrics=metrics)
+  (steps before the episode ended, the STOP step included), lengths, metrics (per world),
+  metrics_mean (over the worlds, reduced on device). `mesh`: worlds split over its devices."""
+  scenes, eps, b = _worlds_on(mesh, w)
+  frames, prims, valid, metrics = _collect_fn(scfg)(scenes, eps)
+  mean = _masked_mean(metrics, b)
+  frames, prims, valid, metrics, mean = sharding.to_host((frames, prims, valid, metrics, mean))
+  frames, prims, valid, metrics = jax.tree.map(lambda x: x[:b], (frames, prims, valid, metrics))
+  return dict(frames=frames, primitives=prims, valid=valid, lengths=valid.sum(1), metrics=metrics,
+              metrics_mean=mean)
+
+
+# -- several devices (navid_jax.sharding): worlds split over the mesh, padded to fill it.
+def _worlds_on(mesh, w: Worlds):
+  """(scenes, episodes, B): as they are without a mesh; else padded to a multiple of the
+  mesh's devices (the last world repeated) and split over all of them."""
+  if mesh is None:
+    return w.scenes, w.episodes, len(w.texts)
+  (scenes, eps), b = sharding.pad_batch((w.scenes, w.episodes), mesh.size)
+  return (*sharding.put_global((scenes, eps), sharding.batch_sharding(mesh)), b)
+
+
+def place_worlds(w: Worlds, mesh) -> Worlds:
+  """Worlds on the mesh for functions that take them as they are (evaluation): split
+  over the devices when their number divides B, else replicated."""
+  b = len(w.texts)
+  sh = sharding.batch_sharding(mesh) if b % mesh.size == 0 else sharding.replicated(mesh)
+  scenes, eps = sharding.put_global(jax.device_get((w.scenes, w.episodes)), sh)
+  return w._replace(scenes=scenes, episodes=eps)
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _masked_mean(metrics: dict, b: int) -> dict:
+  """Mean over the first b worlds of each per-world metric (an all-reduce on a mesh)."""
+  return jax.tree.map(lambda x: jnp.mean(x[:b].astype(jnp.float32)), metrics)
+# -- end several devices
 
 
 # ---- training samples ---------------------------------------------------------------------
@@ -226,15 +257,27 @@ def _rollout_fn(ag, scfg: SimConfig, beta: float):
   return jax.jit(run)
 
 
-def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: float = 0.0) -> dict:
+def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: float = 0.0,
+                  mesh=None) -> dict:
   """Run the agent (expert mixing with prob. beta) in the worlds for scfg.max_steps steps.
   Returns numpy: frames, primitives, valid, queried, labels (expert action index at every
-  step), model_actions, metrics (per world)."""
+  step), model_actions, metrics (per world), metrics_mean (reduced on device). `mesh`:
+  worlds and agent states split over its devices, params placed by the sharding rules."""
   tok = ag.tok
-  ins = [tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts]
+  scenes, eps, b = _worlds_on(mesh, w)
+  texts = list(w.texts) + [w.texts[-1]] * (len(eps.start) - b)
+  ins = [tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in texts]
+  if mesh is not None:
+    params = jax.device_put(params, sharding.tree_shardings(params, mesh))
   ast = ag.reset(params, ins)
-  out = _rollout_fn(ag, scfg, float(beta))(params, w.scenes, w.episodes, ast, key)
-  return jax.device_get(out)
+  if mesh is not None:  # agent state [B, ...], its KV cache [L, B, ...]: split over B
+    rows = lambda t, spec: jax.tree.map(lambda _: sharding.NamedSharding(mesh, spec), t)
+    ast = jax.device_put(ast, rows(ast, sharding.BATCH)._replace(
+        cache=rows(ast.cache, sharding.P(None, sharding.AXES))))
+  out = _rollout_fn(ag, scfg, float(beta))(params, scenes, eps, ast, key)
+  out['metrics_mean'] = _masked_mean(out['metrics'], b)
+  out = sharding.to_host(out)
+  return {k: v if k == 'metrics_mean' else jax.tree.map(lambda x: x[:b], v) for k, v in out.items()}
 
 
 def dagger_branches(tok, tp, cfg: NaVidConfig, instruction: str, roll: dict, b: int):

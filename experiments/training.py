@@ -7,6 +7,9 @@ Stages, each resumable from the run directory:
   3. training on packed trajectories (AdamW, warm-up + cosine), with co-training branches
      (instruction reasoning, scene QA) by ratio, evaluation on fixed val_unseen episodes
      with the incremental agent every `eval_every` steps, orbax checkpoints (best by SPL).
+Metrics go to run_dir/log.jsonl and, as TensorBoard scalars (train/loss, train/answer_acc
+(token accuracy on answer tokens), train/lr, train/grad_norm, train/tok_per_s, eval/sr,
+eval/spl, eval/ne, eval/os, ...), to event files in run_dir (`navid_jax.tblog`).
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import pipeline
-from navid_jax import actions, data, model, sequence, train_state
+from navid_jax import actions, data, model, sequence, tblog, train_state
 from navid_jax import agent as agent_lib
 from navid_jax.config import NaVidConfig, get_config
 from navid_jax.tokenizer import Tokenizer, train_bpe
@@ -43,6 +46,7 @@ class RunConfig:
   vocab_size: int = 0            # tokenizer size; 0 = the LLM's vocab_size
   log_every: int = 10
   seed: int = 0
+  mesh: str = ''                 # '' = one device; 'data=4,fsdp=2': sharded (navid_jax.sharding)
 
   def __post_init__(self):
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
@@ -58,12 +62,21 @@ class RunConfig:
 RUN_PRESETS = {
     # The embedded default: about 5 minutes on a 2-core CPU.
     'tiny': RunConfig(train_episodes=16, collect_batch=16, eval_episodes=4, pack_len=1280, max_branches=3),
-    'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=3072,
+    # One H100 in one ~9 min call: 2048 oracle episodes (820k sim frames, ~20 s at 40k/s),
+    # 1000 steps of 16 packs x 8 branches (~2.5 passes over the ~50k query samples). Per step
+    # ~18 TFLOP dense (LLM 16 x 2560 tokens x 6 x 25M params = 6 TFLOP, [T,T] attention 5,
+    # ViT + Q-Former ~3 GFLOP a frame x 16 x ~140 frames = 7): 0.12-0.18 s at 100-150
+    # TFLOP/s, about the host's packing time (~4 us a token, overlapped), so ~3-4 min of
+    # training; the rest is compiles (~3 min) and 2 evaluations of 128 episodes.
+    # pack_len fits a 400-frame DAgger trajectory's history (7 + 399 x 5) plus a branch.
+    'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=2560,
                        max_branches=8, log_every=50),
     'base': RunConfig(train_episodes=8192, collect_batch=256, eval_episodes=256, pack_len=4096,
                       max_branches=8, log_every=50),
 }
 SIM_PRESET = {'tiny': 'tiny', 'small': 'small', 'base': 'base', 'navid_7b': 'base'}
+# Model fields a job preset sets beyond the model preset: bf16 compute for the GPU presets.
+JOB_MODEL = {'small': dict(dtype='bfloat16'), 'base': dict(dtype='bfloat16')}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +92,7 @@ def make_job(preset: str, run_dir: str, **overrides) -> Job:
   """Presets by name; overrides keyed 'model', 'sim', 'train', 'run' (dicts of fields)."""
   if preset not in RUN_PRESETS:
     raise ValueError(f'unknown preset {preset!r}; expected one of {sorted(RUN_PRESETS)}')
-  sections = {'model': get_config(preset), 'sim': get_sim_config(SIM_PRESET[preset]),
+  sections = {'model': get_config(preset, **JOB_MODEL.get(preset, {})), 'sim': get_sim_config(SIM_PRESET[preset]),
               'train': train_state.get_train_config(preset), 'run': RUN_PRESETS[preset]}
   for k, v in overrides.items():
     if k not in sections:
@@ -133,13 +146,19 @@ def missing_chunks(ds: data.Dataset, prefix: str, indices: range, size: int) -> 
   return chunks
 
 
+def job_mesh(job: Job):
+  """The job's device mesh (`RunConfig.mesh`), or None for one device."""
+  from navid_jax import sharding
+  return sharding.make_mesh(job.run.mesh) if job.run.mesh else None
+
+
 def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
   """Oracle trajectories for train episodes 0..train_episodes-1, in shards of collect_batch."""
   for idx in missing_chunks(ds, 'oracle', range(job.run.train_episodes), job.run.collect_batch):
     sid = f'oracle-{idx[0]:07d}-{idx[-1] + 1:07d}'
     w = pipeline.worlds('train', idx, job.sim, job.run.seed, qa=True)
     t0 = time.time()
-    d = pipeline.collect_oracle(w, job.sim)
+    d = pipeline.collect_oracle(w, job.sim, mesh=job_mesh(job))
     ids = [tok.encode_instruction(t, job.model.max_instruction_len) for t in w.texts]
     ds.append_shard(sid, dict(frames=d['frames'], primitives=d['primitives'], length=d['lengths'],
                               instruction=w.texts, instr_ids=ids, qa=w.qa, round=0, split='train',
@@ -170,10 +189,20 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator) -> tu
   return ins, br
 
 
-def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int) -> tuple[model.Batch, int]:
-  """(batch of packed sequences, real tokens in it), built on the host."""
+def frame_pad(job: Job, ds: data.Dataset) -> int:
+  """Frames per batch row: the dataset's longest trajectory rounded up to 8 (at most the
+  sim's step cap). Frames past a row's last query are never referenced, so this only cuts
+  the vision work on padding; it changes when a DAgger round adds longer trajectories."""
+  longest = max((int(rec['max_len']) for rec in ds.shards), default=job.sim.max_steps)
+  return min(job.sim.max_steps, -(-longest // 8) * 8)
+
+
+def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
+                f_pad: int | None = None) -> tuple[model.Batch, int]:
+  """(batch of packed sequences, real tokens in it), built on the host; frames padded to
+  f_pad (default the sim's step cap; `run` uses `frame_pad`)."""
   cfg = job.model
-  f_pad = job.sim.max_steps
+  f_pad = f_pad or job.sim.max_steps
   metas, frames, ids = [], [], []
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
@@ -222,10 +251,34 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> 
   per = out['metrics'][evaluation.rkey(job.sim.success_radius)]
   m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in per.items()}
   return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
-              ndtw=m['ndtw'], episodes=len(w.texts))
+              ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(out['steps'])),
+              **action_shares(out['actions'][out['queried']], job.model.actions))
+
+
+def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
+  """Shares of stop / forward / turn among the agent's chosen action indices (the
+  symptom of an agent that always stops or never does)."""
+  chosen = np.asarray(chosen, np.int64)
+  kinds = np.asarray([a.kind for a in actions.all_actions(acfg)])[chosen[chosen >= 0]]
+  n = max(len(kinds), 1)
+  return dict(act_stop=float(np.sum(kinds == actions.STOP)) / n,
+              act_forward=float(np.sum(kinds == actions.FORWARD)) / n,
+              act_turn=float(np.sum((kinds == actions.LEFT) | (kinds == actions.RIGHT))) / n)
 
 
 # ---- curves ------------------------------------------------------------------------------
+
+TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
+TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn')
+
+
+def tb_scalars(rec: dict) -> dict[str, float]:
+  """TensorBoard tags of a log.jsonl record: train/<k> for a progress record, eval/<k> for
+  an evaluation ({'step', 'eval': {...}})."""
+  if 'eval' in rec:
+    return {f'eval/{k}': float(rec['eval'][k]) for k in TB_EVAL if k in rec['eval']}
+  return {f'train/{k}': float(rec[k]) for k in TB_TRAIN if k in rec}
+
 
 def plot_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
   """PNG of the training loss (blue) and answer accuracy (orange, right axis 0..1) from log.jsonl."""
@@ -255,12 +308,17 @@ def plot_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
 
 def run(job: Job, log=print) -> dict:
   """Stages 1-3; returns the final evaluation. Started again on the same run_dir, resumes."""
+  if job.run.mesh:  # several hosts: before the first jax computation
+    from navid_jax import sharding
+    sharding.initialize_distributed()
   os.makedirs(job.run_dir, exist_ok=True)
   cfg, rc, tcfg = job.model, job.run, job.train
   log_path = os.path.join(job.run_dir, 'log.jsonl')
+  tb = tblog.EventWriter(job.run_dir)  # TensorBoard: a new event file per run, beside log.jsonl
   def jlog(rec):
     with open(log_path, 'a') as f:
       f.write(json.dumps(rec) + '\n')
+    tb.scalars(rec['step'], tb_scalars(rec))
   # 1. tokenizer from the train split's text (the episodes we will collect).
   w_train = pipeline.worlds('train', list(range(min(rc.train_episodes, 256))), job.sim, rc.seed, qa=True)
   tok = get_tokenizer(job, w_train)
@@ -272,23 +330,45 @@ def run(job: Job, log=print) -> dict:
   log(f'dataset: {ds.num_trajectories} trajectories, {ds.num_samples} step samples')
   # 3. train.
   w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)
-  template = train_state.abstract_train_state(cfg, tcfg)
+  mesh = job_mesh(job)  # -- several devices: sharded state, step and batches when set
+  if mesh is not None:
+    from navid_jax import sharding
+    w_eval = pipeline.place_worlds(w_eval, mesh)
+    template = train_state.abstract_sharded_train_state(cfg, tcfg, mesh)
+  else:
+    template = train_state.abstract_train_state(cfg, tcfg)
   restored = train_state.restore_latest(job.run_dir, template)
   if restored is None:
-    state, pos = train_state.init_train_state(jax.random.key(tcfg.seed), cfg, tcfg), None
+    init = train_state.init_train_state if mesh is None else (
+        lambda k, c, t: train_state.init_train_state_sharded(k, c, t, mesh))
+    state, pos = init(jax.random.key(tcfg.seed), cfg, tcfg), None
   else:
     state, extra = restored
     pos = extra.get('data_position')
     log(f'resumed from step {int(state.step)}')
   ckpt = train_state.open_checkpoints(job.run_dir, cfg, tcfg, tok)
-  step_fn = train_state.jit_train_step(cfg, tcfg)
+  step_fn = train_state.jit_train_step(cfg, tcfg, mesh)
+  if mesh is not None and min(tcfg.batch_size, ds.num_trajectories) % mesh.size:
+    raise ValueError(f'batch of {min(tcfg.batch_size, ds.num_trajectories)} trajectories does not split '
+                     f'over the {mesh.size} devices of mesh {job.run.mesh!r}; set train.batch_size')
   it = ds.batches(tcfg.seed, min(tcfg.batch_size, ds.num_trajectories), pos)
+  f_pad = frame_pad(job, ds)
   result, t0, step = {}, time.time(), int(state.step)
   step0, tokens = step, 0
+
+  def next_batch(at: int):
+    idx, p = next(it)
+    b, n = build_batch(job, tok, tp, ds, idx, at, f_pad)
+    if mesh is not None:
+      b = sharding.shard_batch(b, mesh)
+    return b, n, p
+
+  nxt = next_batch(step) if step < tcfg.total_steps else None
   while step < tcfg.total_steps:
-    idx, pos = next(it)
-    batch, batch_tokens = build_batch(job, tok, tp, ds, idx, step)
+    batch, batch_tokens, pos = nxt
     state, m = step_fn(state, batch)
+    # The next batch is built on the host while the device runs this step (dispatch is async).
+    nxt = next_batch(step + 1) if step + 1 < tcfg.total_steps else None
     if not bool(m['finite']):
       raise FloatingPointError(f'non-finite loss or gradient at step {step} (loss {float(m["loss"])})')
     step += 1
@@ -310,6 +390,7 @@ def run(job: Job, log=print) -> dict:
     elif step % tcfg.save_every == 0:
       train_state.save(ckpt, state, {'data_position': pos})
   ckpt.close()
+  tb.close()
   plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   if not result:  # nothing left to train (already finished): evaluate what is there
     result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))

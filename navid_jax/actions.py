@@ -330,8 +330,38 @@ def candidate_batch(tokenizer: 'Tokenizer', cfg: ActionConfig = ActionConfig(),
   return ids, mask, acts
 
 
-def score_candidates(logits_ALV: jax.Array, ids_AL: jax.Array, mask_AL: jax.Array) -> jax.Array:
-  """Sum of log-likelihoods of each candidate answer. Pure jnp; jit- and vmap-safe.
+SCORE_MODES = ('sum', 'mean', 'trie')
+
+
+def candidate_siblings(ids_AL: np.ndarray, mask_AL: np.ndarray) -> np.ndarray:
+  """int32[A, L, A]: for token l of candidate a, the distinct token ids that any candidate
+  sharing a's first l tokens has at position l (a's own first), padded with -1. These are
+  the choices of the candidate trie at that point; a token with no alternative (one
+  sibling, e.g. 'forward' after 'move', or 'cm') is fixed by the tokens before it."""
+  ids, mask = np.asarray(ids_AL), np.asarray(mask_AL, bool)
+  a_n, l_n = ids.shape
+  out = np.full((a_n, l_n, a_n), -1, np.int32)
+  for a in range(a_n):
+    for l in range(l_n):
+      if not mask[a, l]:
+        continue
+      same = [b for b in range(a_n) if mask[b, l] and np.array_equal(ids[b, :l], ids[a, :l])
+              and mask[b, :l].all()]
+      sib = [int(ids[a, l])] + sorted({int(ids[b, l]) for b in same} - {int(ids[a, l])})
+      out[a, l, :len(sib)] = sib
+  return out
+
+
+def score_candidates(logits_ALV: jax.Array, ids_AL: jax.Array, mask_AL: jax.Array,
+                     mode: str = 'sum', siblings_ALK: jax.Array | None = None) -> jax.Array:
+  """Log-score of each candidate answer. Pure jnp; jit- and vmap-safe.
+
+  mode 'sum': the sum of its token log-likelihoods (the answer's log-probability);
+  'mean': that sum over the answer's length (length-normalised);
+  'trie': the log-probability of the choice under decoding constrained to the candidates:
+  at each token, log softmax over only the sibling tokens of the candidate trie
+  (`candidate_siblings`, needed then), so tokens fixed by the earlier ones count 0 and the
+  A scores are a distribution (logsumexp = 0) whatever the answers' lengths.
 
   logits_ALV [..., A, L, V]: logits (or log-probs: log_softmax is idempotent) already
   aligned with the targets, i.e. logits_ALV[a, l] is the distribution the model gives
@@ -339,7 +369,22 @@ def score_candidates(logits_ALV: jax.Array, ids_AL: jax.Array, mask_AL: jax.Arra
   against ids_AL/mask_AL [A, L]. Returns float32 [..., A]; masked tokens contribute 0.
   Pick with `jnp.argmax(scores, -1)`, an index into `all_actions`.
   """
-  logp_ALV = jax.nn.log_softmax(logits_ALV.astype(jnp.float32), axis=-1)
+  if mode not in SCORE_MODES:
+    raise ValueError(f'score mode {mode!r} unknown; expected one of {SCORE_MODES}')
+  logits_ALV = logits_ALV.astype(jnp.float32)
+  if mode == 'trie':
+    if siblings_ALK is None:
+      raise ValueError("score mode 'trie' needs siblings_ALK (actions.candidate_siblings)")
+    sib = jnp.asarray(siblings_ALK, jnp.int32)
+    sib = jnp.broadcast_to(sib, logits_ALV.shape[:-1] + sib.shape[-1:])
+    lg_ALK = jnp.take_along_axis(logits_ALV, jnp.maximum(sib, 0), axis=-1)
+    lg_ALK = jnp.where(sib >= 0, lg_ALK, -jnp.inf)
+    tok_AL = lg_ALK[..., 0] - jax.nn.logsumexp(lg_ALK, axis=-1)   # own token is sibling 0
+    return jnp.sum(jnp.where(mask_AL, tok_AL, 0.0), axis=-1)
+  logp_ALV = jax.nn.log_softmax(logits_ALV, axis=-1)
   ids = jnp.broadcast_to(ids_AL, logp_ALV.shape[:-1]).astype(jnp.int32)
   tok_AL = jnp.take_along_axis(logp_ALV, ids[..., None], axis=-1)[..., 0]
-  return jnp.sum(jnp.where(mask_AL, tok_AL, 0.0), axis=-1)
+  total = jnp.sum(jnp.where(mask_AL, tok_AL, 0.0), axis=-1)
+  if mode == 'mean':
+    total = total / jnp.maximum(jnp.sum(mask_AL, axis=-1), 1)
+  return total

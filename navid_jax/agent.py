@@ -73,10 +73,17 @@ class AgentConfig:
   decode: str = 'candidates'   # 'candidates' (100% valid by construction) or 'greedy'
   temperature: float = 0.0     # 0 = argmax; > 0 samples (tokens or candidates)
   max_steps: int = 400         # primitive step cap; a forced stop ends the episode there
+  # Candidate score (actions.score_candidates): 'trie' = the choice's probability under
+  # decoding constrained to the candidates (tokens fixed by earlier ones count 0); 'sum' /
+  # 'mean' = total / length-normalised token log-likelihood. 'sum' makes an under-trained
+  # model always answer the shortest sentence ('stop'); 'trie' equals it once trained.
+  score: str = 'trie'
 
   def __post_init__(self):
     if self.decode not in ('candidates', 'greedy'):
       raise ValueError(f"decode must be 'candidates' or 'greedy', got {self.decode!r}")
+    if self.score not in actions.SCORE_MODES:
+      raise ValueError(f'score must be one of {actions.SCORE_MODES}, got {self.score!r}')
     if self.temperature < 0:
       raise ValueError(f'temperature must be >= 0, got {self.temperature}')
 
@@ -93,6 +100,7 @@ class Agent:
     self.Ls = sequence.suffix_capacity(tp, cfg.max_instruction_len)
     ids, mask, _ = actions.candidate_batch(tokenizer, cfg.actions, cfg.max_answer_len)
     self.cand_ids, self.cand_mask = jnp.asarray(ids), jnp.asarray(mask)
+    self.cand_sib = jnp.asarray(actions.candidate_siblings(ids, mask))
     self.A, self.La = ids.shape
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
@@ -288,12 +296,12 @@ class Agent:
     return meta, emb, fill(self.ans0 + jnp.arange(a * la)[None])
 
   def _choose(self, params, hidden_cand, logits_last, key):
-    """Score the A candidates (sum of token log-likelihoods) and pick one."""
+    """Score the A candidates (`AgentConfig.score`) and pick one."""
     b, a, la = hidden_cand.shape[0], self.A, self.La
     lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand).reshape(b, a, la, -1)
     aligned = jnp.concatenate([jnp.broadcast_to(logits_last[:, None, None], (b, a, 1, lg.shape[-1])),
                                lg[:, :, :-1]], axis=2)
-    scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask)
+    scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask, self.acfg.score, self.cand_sib)
     if self.acfg.temperature > 0:
       action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)
     else:

@@ -5,6 +5,10 @@ A `TrainState` is a pytree of arrays only (donate it): step int32[], params (fp3
 opt_state, rng uint32[2] (raw key data; per-step keys are `step_key(state)` =
 fold_in(rng, step), so resuming never needs a mutated key).
 
+On a device mesh (`navid_jax.sharding`): `init_train_state_sharded` (created sharded),
+`jit_train_step(..., mesh)` (sharded in and out, donated), `abstract_sharded_train_state`
+(the restore template: a checkpoint restores onto any mesh).
+
 Run directory layout:
   run_dir/checkpoints/<step>/{state, extra, config, tokenizer, metrics}  (orbax items)
   run_dir/tokenizer.json      written by `open_checkpoints` when given a Tokenizer
@@ -32,7 +36,7 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 
-from navid_jax import model
+from navid_jax import model, sharding
 from navid_jax.config import NaVidConfig
 
 CKPT_SUBDIR = 'checkpoints'
@@ -75,10 +79,12 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     # CPU, a minute or two: loss visibly falls within a few hundred steps.
-    'tiny': TrainConfig(lr=1e-3, warmup_steps=10, total_steps=80, end_lr_frac=0.1, weight_decay=0.0,
-                        b2=0.99, batch_size=4, eval_every=40, save_every=40, keep=2),
-    'small': TrainConfig(lr=3e-4, warmup_steps=300, total_steps=6000, batch_size=16,
-                         eval_every=1000, save_every=500),
+    # lr 3e-3: at 1e-3 the tiny model is still at its length prior after 80 steps.
+    'tiny': TrainConfig(lr=3e-3, warmup_steps=10, total_steps=150, end_lr_frac=0.1, weight_decay=0.0,
+                        b2=0.99, batch_size=4, eval_every=75, save_every=75, keep=2),
+    # One H100, one call of ~9 min with collection and evaluation (experiments/training.py).
+    'small': TrainConfig(lr=1e-3, warmup_steps=100, total_steps=1000, batch_size=16,
+                         eval_every=500, save_every=250),
     'base': TrainConfig(lr=2e-4, warmup_steps=500, total_steps=20000, batch_size=32,
                         eval_every=2000, save_every=1000),
     # LLaMA-VID / NaVid fine-tuning recipe: lr 2e-5, 3% warm-up, no decay, frozen EVA-CLIP.
@@ -206,8 +212,10 @@ def step_key(state: TrainState) -> jax.Array:
 
 
 def train_step(state: TrainState, batch: model.Batch, model_cfg: NaVidConfig,
-               tcfg: TrainConfig) -> tuple[TrainState, dict]:
+               tcfg: TrainConfig, grad_shardings: Any = None) -> tuple[TrainState, dict]:
   """One AdamW update on `batch`. Jit with static_argnums=(2, 3), donate_argnums=(0,).
+  `grad_shardings` (the params' shardings, on a mesh): gradients are reduce-scattered to
+  them instead of all-reduced whole.
 
   metrics: loss, token_acc, branches (from model.loss_fn), grad_norm (trainable leaves,
   before clipping), lr (of this update), finite (bool). A non-finite loss or gradient
@@ -215,6 +223,8 @@ def train_step(state: TrainState, batch: model.Batch, model_cfg: NaVidConfig,
   frozen = _frozen_keys(tcfg, state.params)
   (loss, metrics), grads = jax.value_and_grad(model.loss_fn, has_aux=True)(
       state.params, model_cfg, batch)
+  if grad_shardings is not None:
+    grads = jax.lax.with_sharding_constraint(grads, grad_shardings)
   grad_norm = optax.tree.norm({k: v for k, v in grads.items() if k not in frozen})
   finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
   tx = make_optimizer(tcfg, state.params)
@@ -227,10 +237,48 @@ def train_step(state: TrainState, batch: model.Batch, model_cfg: NaVidConfig,
   return new, metrics
 
 
-def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig):
-  """`train_step` jitted for these configs, donating the state: f(state, batch)."""
-  f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
-  return lambda state, batch: f(state, batch, model_cfg, tcfg)
+def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None,
+                   rules: sharding.ShardingRules = sharding.ShardingRules()):
+  """`train_step` jitted for these configs, donating the state: f(state, batch).
+  With `mesh`: state in and out sharded by `rules` (`state_shardings`), the batch split
+  over every device (`sharding.shard_batch`), metrics replicated."""
+  if mesh is None:
+    f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
+    return lambda state, batch: f(state, batch, model_cfg, tcfg)
+  return _sharded_step(model_cfg, tcfg, mesh, rules)
+
+
+@functools.lru_cache(maxsize=None)
+def _sharded_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh,
+                  rules: sharding.ShardingRules):
+  st = state_shardings(model_cfg, tcfg, mesh, rules)
+  return jax.jit(lambda state, batch: train_step(state, batch, model_cfg, tcfg, st.params),
+                 in_shardings=(st, sharding.batch_sharding(mesh)),
+                 out_shardings=(st, sharding.replicated(mesh)), donate_argnums=(0,))
+
+
+# ------------------------------------------------------------- sharded state (a mesh)
+
+def state_shardings(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh,
+                    rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
+  """NamedShardings of every TrainState leaf by the parameter rules (optimiser moments
+  follow their parameter's name, so they shard alike)."""
+  return sharding.tree_shardings(abstract_train_state(model_cfg, tcfg), mesh, rules)
+
+
+def init_train_state_sharded(key: jax.Array, model_cfg: NaVidConfig, tcfg: TrainConfig,
+                             mesh: jax.sharding.Mesh,
+                             rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
+  """`init_train_state` created directly sharded on `mesh` (jit with out_shardings from
+  eval_shape): no device ever holds the whole state. Same values as the unsharded init."""
+  return sharding.sharded_init(lambda k: _init_train_state(k, model_cfg, tcfg), mesh, key, rules=rules)
+
+
+def abstract_sharded_train_state(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh,
+                                 rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
+  """ShapeDtypeStructs with the rules' shardings on `mesh`: the template that `restore`
+  fills sharded, onto any mesh (whatever mesh the checkpoint was saved from)."""
+  return sharding.abstract_with_shardings(abstract_train_state(model_cfg, tcfg), mesh, rules)
 
 
 # ------------------------------------------------------------------ checkpoints

@@ -1,7 +1,7 @@
 """Simulator throughput: frames per second of physics plus rendering, per backend.
 
-`python -m experiments.bench sim [--batches 256 1024 4096] [--sizes 64 128] [--iters 5]
- [--steps 10] [--backends jax warp] [--chunk -1] [--preset small] [--out bench_sim.json]`
+`python -m experiments.bench sim [--batches 256 1024 4096] [--sizes 64 128] [--iters 3]
+ [--steps 8] [--backends jax warp] [--chunk -1] [--preset small] [--out bench_sim.json]`
 
 Axis legend: B worlds, T steps per timed call (lax.scan), H = W image size.
 
@@ -9,14 +9,18 @@ Per (backend, B, size) it times three jitted programs, each a lax.scan of T step
 - render:  poses drift every step (so nothing is loop-invariant), frames rendered;
 - physics: one action primitive per world per step (`sim.physics.step_primitive`);
 - both:    physics step, then frames from the new robot poses (the simulator's step).
-frames/s = B * T * iters / seconds, after one warm-up call (compilation excluded).
-Each frame is consumed by a sum so XLA cannot drop it. If `sim.physics` is missing the
-physics columns say why and only rendering is timed.
+frames/s = B * T * iters / seconds, after one warm-up call (compilation excluded; the
+warm-up's extra time is reported as compile seconds). Physics only does not depend on the
+image size or the renderer: it is timed once per B and repeated in the later rows. Each
+frame is consumed by a sum so XLA cannot drop it. Rows print as they finish and the JSON
+is rewritten (atomically) after each, so a run cut short keeps what it measured. If
+`sim.physics` is missing the physics columns say why and only rendering is timed.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import traceback
 
@@ -78,18 +82,24 @@ def _renderer(backend: str, scenes, cfg: SimConfig, b: int, chunk: int):
   raise ValueError(f'unknown backend {backend!r}; expected jax or warp')
 
 
-def _time(fn, args, iters: int) -> float:
-  """Seconds per call of a jitted fn, after one warm-up (compile) call."""
+def _time(fn, args, iters: int) -> tuple[float, float]:
+  """(seconds per call, compile seconds) of a jitted fn; the first call is the warm-up."""
+  t0 = time.perf_counter()
   jax.block_until_ready(fn(*args))
+  first = time.perf_counter() - t0
   t0 = time.perf_counter()
   for _ in range(iters):
     out = fn(*args)
   jax.block_until_ready(out)
-  return (time.perf_counter() - t0) / iters
+  per_call = (time.perf_counter() - t0) / iters
+  return per_call, max(first - per_call, 0.0)
 
 
-def bench_one(backend: str, b: int, size: int, args, phys) -> dict:
-  """One table row: frames/s of render, physics and both for B worlds at size px."""
+def bench_one(backend: str, b: int, size: int, args, phys, physics_cache: dict | None = None) -> dict:
+  """One table row: frames/s of render, physics and both for B worlds at size px.
+
+  physics_cache: {B: physics_fps} shared by the rows of one run (physics only is the same
+  program at every size and backend); a row that reuses it has physics_compile_s 0."""
   cfg = get_sim_config(args.preset, image_size=size)
   key = jax.random.key(args.seed)
   scenes = jax.jit(lambda k: scenes_lib.sample_scenes(k, b, cfg))(key)
@@ -106,7 +116,8 @@ def bench_one(backend: str, b: int, size: int, args, phys) -> dict:
       return acc + frames(scenes, p).astype(jnp.uint32).sum(), None
     return jax.lax.scan(body, jnp.uint32(0), jnp.arange(t, dtype=jnp.float32))[0]
 
-  row['render_fps'] = b * t / _time(render_only, (scenes, poses), args.iters)
+  sec, comp = _time(render_only, (scenes, poses), args.iters)
+  row['render_fps'], row['render_compile_s'] = b * t / sec, comp
   if phys is None:
     return row
   init, step, pose_of = phys
@@ -126,13 +137,19 @@ def bench_one(backend: str, b: int, size: int, args, phys) -> dict:
       return data.qpos, acc
     return fn
 
-  row['physics_fps'] = b * t / _time(run(False), (mx_b, data, scenes), args.iters)
-  row['fps'] = b * t / _time(run(True), (mx_b, data, scenes), args.iters)
+  cache = {} if physics_cache is None else physics_cache
+  row['physics_compile_s'] = 0.0
+  if b not in cache:
+    sec, row['physics_compile_s'] = _time(run(False), (mx_b, data, scenes), args.iters)
+    cache[b] = b * t / sec
+  row['physics_fps'] = cache[b]
+  sec, comp = _time(run(True), (mx_b, data, scenes), args.iters)
+  row['fps'], row['compile_s'] = b * t / sec, comp
   return row
 
 
 def _table(rows: list[dict], device: str, note: str) -> str:
-  cols = ('backend', 'worlds', 'px', 'render_fps', 'physics_fps', 'fps', 'chunk')
+  cols = ('backend', 'worlds', 'px', 'render_fps', 'physics_fps', 'fps', 'chunk', 'compile_s')
   head = f'device: {device}' + (f'  ({note})' if note else '')
   lines = [head, ' | '.join(f'{c:>12}' for c in cols)]
   for r in rows:
@@ -140,7 +157,8 @@ def _table(rows: list[dict], device: str, note: str) -> str:
       lines.append(f'{r["backend"]:>12} | {r["worlds"]:>12} | {r["px"]:>12} | error: {r["error"]}')
       continue
     cell = lambda v: f'{v:12,.0f}' if isinstance(v, float) else f'{str(v if v is not None else "-"):>12}'
-    lines.append(' | '.join(cell(r.get(c)) for c in cols))
+    comp = sum(r.get(k, 0.0) for k in ('render_compile_s', 'physics_compile_s', 'compile_s'))
+    lines.append(' | '.join(cell(r.get(c)) if c != 'compile_s' else f'{comp:12.1f}' for c in cols))
   return '\n'.join(lines)
 
 
@@ -149,8 +167,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--batches', type=int, nargs='+', default=[256, 1024, 4096])
   p.add_argument('--sizes', type=int, nargs='+', default=[64, 128])
-  p.add_argument('--iters', type=int, default=5, help='timed calls per program')
-  p.add_argument('--steps', type=int, default=10, help='steps per call (lax.scan length)')
+  p.add_argument('--iters', type=int, default=3, help='timed calls per program')
+  p.add_argument('--steps', type=int, default=8, help='steps per call (lax.scan length)')
   p.add_argument('--backends', nargs='+', default=['jax', 'warp'], choices=['jax', 'warp'])
   p.add_argument('--chunk', type=int, default=-1,
                  help='worlds per render chunk (lax.map); -1 auto (PAIR_BUDGET), 0 none')
@@ -165,25 +183,38 @@ def parse(argv: list[str]) -> argparse.Namespace:
   return a
 
 
+def _write_json(path: str, payload: dict) -> None:
+  """Writes payload to path atomically (a temporary file, then os.replace)."""
+  tmp = f'{path}.tmp'
+  with open(tmp, 'w') as f:
+    json.dump(payload, f, indent=1)
+  os.replace(tmp, path)
+
+
 def main(argv: list[str]) -> list[dict]:
   args = parse(argv)
   dev = jax.devices()[0]
   device = f'{dev.platform}:{dev.device_kind} x{jax.device_count()}'
   phys, note = (None, 'render only: --no-physics') if args.no_physics else _physics()
-  rows = []
+  print(_table([], device, note), flush=True)
+  rows, physics_cache = [], {}
+  payload = lambda: {'device': device, 'jax': jax.__version__, 'preset': args.preset,
+                     'physics': phys is not None, 'note': note, 'steps_per_call': args.steps,
+                     'iters': args.iters, 'rows': rows}
   for backend in args.backends:
     for size in args.sizes:
       for b in args.batches:
+        t0 = time.perf_counter()
         try:
-          rows.append(bench_one(backend, b, size, args, phys))
+          row = bench_one(backend, b, size, args, phys, physics_cache)
         except Exception as e:  # one failing row (OOM, missing warp) must not end the run
-          rows.append({'backend': backend, 'worlds': b, 'px': size,
-                       'error': f'{type(e).__name__}: {str(e).splitlines()[0][:160]}',
-                       'trace': traceback.format_exc(limit=3)})
-        print(_table(rows[-1:], device, note).splitlines()[-1], flush=True)
+          row = {'backend': backend, 'worlds': b, 'px': size,
+                 'error': f'{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ""}',
+                 'trace': traceback.format_exc(limit=3)}
+        row['row_s'] = time.perf_counter() - t0
+        rows.append(row)
+        print(_table(rows[-1:], device, note).splitlines()[-1] + f'   ({row["row_s"]:.0f} s)', flush=True)
+        _write_json(args.out, payload())
   print(_table(rows, device, note))
-  with open(args.out, 'w') as f:
-    json.dump({'device': device, 'jax': jax.__version__, 'preset': args.preset,
-               'physics': phys is not None, 'note': note, 'rows': rows}, f, indent=1)
   print(f'wrote {args.out}')
   return rows

@@ -32,8 +32,9 @@ class SimConfig:
   # Action primitives.
   forward_m: float = 0.25
   turn_deg: float = 15.0
-  substeps: int = 10             # MJX steps per primitive
-  timestep: float = 0.02
+  substeps: int = 3              # moving MJX steps per primitive (+ 1 settling, sim.physics)
+  timestep: float = 0.05
+  contact_slots: int = 4         # MJX contact boxes per world: the nearest obstacles, re-picked each substep
   # Navigation.
   grid_res: float = 0.1          # occupancy / geodesic cell, metres
   max_waypoints: int = 8
@@ -52,6 +53,9 @@ class SimConfig:
       raise ValueError(f'image_size must be positive, got {self.image_size}')
     if self.turn_deg <= 0 or 360 % self.turn_deg:
       raise ValueError(f'turn_deg must divide 360, got {self.turn_deg}')
+    if self.contact_slots <= 0 or self.substeps <= 0:
+      raise ValueError(f'contact_slots and substeps must be positive, got {self.contact_slots} '
+                       f'and {self.substeps}')
 
   @property
   def grid_cells(self) -> int:

@@ -8,6 +8,9 @@ Model layout (ids are stable, tests and the renderer rely on them):
   (`scenes.geom_types`); floors and ellipsoids are visual only (contype = conaffinity = 0),
   walls and furniture boxes are contype 1 / conaffinity 0, so they collide with the robot
   only, never with each other. Contacts are frictionless (condim 1): the robot slides.
+  Their solref is direct (stiffness 1/dt^2, damping 1/dt): a penetration is removed in
+  one step and the normal velocity into the obstacle cancelled (deadbeat), so a few
+  long substeps stop the robot at the surface.
 - body 1 "robot": slide x, slide y, hinge yaw (qpos = x, y, yaw), velocity actuators on
   the three joints; collision capsule of radius cfg.robot_radius from 0.05 m above the
   floor (never touching it) to just below the camera; geom group ROBOT_GROUP so a ray
@@ -16,6 +19,17 @@ Model layout (ids are stable, tests and the renderer rely on them):
   (frames are square, so that is also the horizontal field of view).
 - one dummy material (unused by the geoms, which keep their own rgba): `mjx.ray` indexes
   `mat_rgba`, which must not be empty.
+
+Physics runs on a second, small MJX model of the same template (`put_contact_model`):
+the scene slots are replaced by K = cfg.contact_slots contact boxes (geoms 0..K-1 on the
+world body, robot capsule geom K) that `sim.physics` fills with the obstacles nearest
+the robot at every substep. MJX has no broad phase and its kinematics transforms every
+geom every step, so K boxes instead of G scene geoms are ~17x less work per substep
+(CPU, `small` preset: 94 scene geoms, 76 of them colliding, K = 4).
+The full model (`template_model`, `scene_to_mjmodel`, `put_template`) keeps every slot:
+it is the CPU reference (MuJoCo's own broad phase over all walls and furniture; parity
+in tests/world/test_physics.py), the ray-casting reference and the per-world geometry
+that `sim.physics` reads its obstacles from.
 
 Per-world geometry: MJX reads `geom_pos/size/quat/rgba` as traced arrays in kinematics,
 collision (boxes are built from `geom_size` at trace time) and ray casting; the derived
@@ -40,15 +54,19 @@ from sim.scenes import Scene
 
 ROBOT_BODY = 1
 ROBOT_GROUP = 3
+CONTACT_GROUP = 4          # contact boxes (invisible, contact model only)
+SOLVER_ITERATIONS = 8       # Newton iterations (nv = 3, <= K frictionless rows: converges in a few)
+LS_ITERATIONS = 8
 CAPSULE_BOTTOM = 0.05       # metres between the floor and the capsule's lowest point
 VEL_GAIN = 100.0            # kv of the velocity actuators (unused by step_primitive)
 WORLD_FIELDS = ('geom_pos', 'geom_size', 'geom_quat', 'geom_rgba', 'geom_rbound', 'geom_aabb')
 
 _TEMPLATE = """<mujoco model="navid_apartment">
   <compiler angle="radian"/>
-  <option timestep="{timestep}" integrator="Euler" gravity="0 0 0" cone="pyramidal"/>
+  <option timestep="{timestep}" integrator="Euler" gravity="0 0 0" cone="pyramidal"
+          iterations="{iterations}" ls_iterations="{ls_iterations}"/>
   <default>
-    <geom condim="1" solref="{solref} 1" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"/>
+    <geom condim="1" solref="{solref}" solimp="0.95 0.99 0.001" contype="0" conaffinity="0"/>
   </default>
   <asset><material name="dummy" rgba="1 1 1 1"/></asset>
   <worldbody>
@@ -84,8 +102,9 @@ def _colliding(cfg: SimConfig) -> np.ndarray:
   return (types == scenes_lib.BOX) & ~is_floor
 
 
-def mjcf_xml(cfg: SimConfig, scene=None) -> str:
-  """The MJCF text: the template with every slot disabled, or filled from one numpy scene."""
+def mjcf_xml(cfg: SimConfig, scene=None, contacts_only: bool = False) -> str:
+  """The MJCF text: the template with every slot disabled, or filled from one numpy scene;
+  contacts_only: the contact model's (K parked contact boxes instead of the scene slots)."""
   scenes_lib.check_config(cfg)
   if cfg.camera_height - cfg.robot_radius - 0.02 <= CAPSULE_BOTTOM + cfg.robot_radius:
     raise ValueError(f'camera_height {cfg.camera_height} too low for robot_radius {cfg.robot_radius}')
@@ -104,13 +123,19 @@ def mjcf_xml(cfg: SimConfig, scene=None) -> str:
     pos, size, yaw, rgba = s.geom_pos, s.geom_size, s.geom_yaw, s.geom_rgba
   f = lambda v: ' '.join(f'{float(x):.9g}' for x in np.atleast_1d(v))
   lines = []
-  for g, name in enumerate(_slot_names(cfg)):
+  for g, name in enumerate([] if contacts_only else _slot_names(cfg)):
     quat = [np.cos(yaw[g] / 2), 0.0, 0.0, np.sin(yaw[g] / 2)]
     con = 'contype="1"' if coll[g] else ''
     lines.append(f'    <geom name="{name}" type="{_TYPE_NAMES[int(types[g])]}" pos="{f(pos[g])}" '
                  f'size="{f(size[g])}" quat="{f(quat)}" rgba="{f(rgba[g])}" {con}/>')
+  if contacts_only:
+    lines = [f'    <geom name="contact{k}" type="box" pos="0 0 {scenes_lib.DISABLED_Z}" '
+             f'size="0.05 0.05 0.05" group="{CONTACT_GROUP}" rgba="0 0 0 0" contype="1"/>'
+             for k in range(cfg.contact_slots)]
   return _TEMPLATE.format(
-      timestep=cfg.timestep, solref=2 * cfg.timestep, geoms='\n'.join(lines), radius=cfg.robot_radius,
+      timestep=cfg.timestep, iterations=SOLVER_ITERATIONS, ls_iterations=LS_ITERATIONS,
+      solref=f'{-1.0 / cfg.timestep ** 2:.9g} {-1.0 / cfg.timestep:.9g}', geoms='\n'.join(lines),
+      radius=cfg.robot_radius,
       cap_lo=CAPSULE_BOTTOM + cfg.robot_radius, cap_hi=cfg.camera_height - cfg.robot_radius - 0.02,
       group=ROBOT_GROUP, camera_height=cfg.camera_height, fov=cfg.fov_deg, kv=VEL_GAIN)
 
@@ -138,6 +163,11 @@ def yaw_to_quat(yaw: jax.Array) -> jax.Array:
   return jnp.stack([jnp.cos(yaw / 2), z, z, jnp.sin(yaw / 2)], -1)
 
 
+def colliding_slots(cfg: SimConfig) -> np.ndarray:
+  """i32[N]: the scene slots that block the robot (wall and furniture boxes)."""
+  return np.flatnonzero(_colliding(cfg))
+
+
 def world_fields(mx: mjx.Model, scene: Scene) -> dict:
   """Per-world model fields of one scene: {name: f32[G1,...]} for WORLD_FIELDS (the
   robot's row G is the template's). rbound/aabb as MuJoCo's compiler derives them."""
@@ -159,6 +189,17 @@ def world_model(mx: mjx.Model, scene: Scene) -> mjx.Model:
 def put_template(cfg: SimConfig) -> mjx.Model:
   """The MJX template model (JAX implementation), shared by all worlds."""
   return mjx.put_model(template_model(cfg), impl='jax')
+
+
+@functools.lru_cache(maxsize=16)
+def contact_mjmodel(cfg: SimConfig) -> mujoco.MjModel:
+  """CPU model of the contact template (K contact boxes, then the robot); do not mutate."""
+  return mujoco.MjModel.from_xml_string(mjcf_xml(cfg, contacts_only=True))
+
+
+def put_contact_model(cfg: SimConfig) -> mjx.Model:
+  """The MJX model physics steps: geoms 0..K-1 the contact boxes (parked), geom K the robot."""
+  return mjx.put_model(contact_mjmodel(cfg), impl='jax')
 
 
 def batched_mjx_model(scenes: Scene, cfg: SimConfig, mx: mjx.Model | None = None):

@@ -17,7 +17,9 @@ Conventions (shared with the robot camera of `sim.mjcf` and with `mujoco.mj_ray`
 The kernel is one dense [G, P] computation per world: every ray against every geom in
 the geom's local frame (yaw-rotated), then one (distance, slot) min-reduction over G that
 XLA can fuse with its element-wise producers (on GPU: one thread per pixel looping over
-geoms). Floor and wall slots are boxes by layout and take a cheaper box-only test. Shading
+geoms). Slots that are boxes in the `sim.scenes` layout (`layout_boxes`: floors, walls,
+furniture box parts) take a cheaper box-only test, the rest (ellipsoids) the general
+quadric one: `render` assumes scenes of that layout (as `sim.scenes` samples). Shading
 (Lambert from a fixed key light, a camera headlight, ambient, distance falloff) runs on
 [P] after the reduction. All fp32: depth parity with MuJoCo needs it.
 """
@@ -31,6 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from sim import scenes as scenes_lib
 from sim.config import SimConfig
 from sim.scenes import Scene
 
@@ -203,12 +206,12 @@ def _hit_any(g: _Geoms, d_P3: jax.Array) -> jax.Array:
   return jnp.where(col(g.live), t, _INF)
 
 
-def _min_reduce(t_GP: jax.Array, first: int = 0) -> tuple[jax.Array, jax.Array]:
-  """Nearest hit per ray: (distance f32[P], slot i32[P], slots numbered from `first`).
+def _min_reduce(t_GP: jax.Array, slots: np.ndarray) -> tuple[jax.Array, jax.Array]:
+  """Nearest hit per ray: (distance f32[P], slot i32[P]); row g of t_GP is slot slots[g].
 
   Ties go to the lower slot, as in mj_ray; misses give (inf, -1).
   """
-  idx = jax.lax.broadcasted_iota(jnp.int32, t_GP.shape, GEOM_AXIS) + first
+  idx = jnp.broadcast_to(_col(jnp.asarray(slots, jnp.int32)), t_GP.shape)
 
   def pick(x, y):
     take = (y[0] < x[0]) | ((y[0] == x[0]) & (y[1] < x[1]))
@@ -218,22 +221,39 @@ def _min_reduce(t_GP: jax.Array, first: int = 0) -> tuple[jax.Array, jax.Array]:
   return t, jnp.where(jnp.isfinite(t), gid, -1)
 
 
-def _nearest(g: _Geoms, d_P3: jax.Array, n_box: int) -> tuple[jax.Array, jax.Array]:
-  """Slots [0, n_box) are boxes by layout (floors, walls) and take the cheap box test."""
-  if not 0 <= n_box <= g.cos.shape[0]:
-    raise ValueError(f'n_box must be in [0, G={g.cos.shape[0]}], got {n_box}')
-  head = jax.tree.map(lambda v: v[:n_box], g)
-  tail = jax.tree.map(lambda v: v[n_box:], g)
+def _take(g: _Geoms, slots: np.ndarray) -> _Geoms:
+  """The geoms of static slot ids (a slice when they are contiguous)."""
+  if slots.size and slots[-1] - slots[0] + 1 == slots.size:
+    return jax.tree.map(lambda v: v[slots[0]:slots[-1] + 1], g)
+  return jax.tree.map(lambda v: v[slots], g)
+
+
+def _nearest(g: _Geoms, d_P3: jax.Array, is_box: np.ndarray) -> tuple[jax.Array, jax.Array]:
+  """Slots where the static bool[G] is_box holds must be boxes and take the cheap box test."""
+  is_box = np.asarray(is_box, bool)
+  if is_box.shape != g.cos.shape:
+    raise ValueError(f'is_box must be bool[G={g.cos.shape[0]}], got shape {is_box.shape}')
   parts = []
-  if n_box:
-    parts.append(_min_reduce(_hit_box(head, d_P3)))
-  if n_box < g.cos.shape[0]:
-    parts.append(_min_reduce(_hit_any(tail, d_P3), first=n_box))
+  for slots, hit in ((np.flatnonzero(is_box), _hit_box), (np.flatnonzero(~is_box), _hit_any)):
+    if slots.size:
+      parts.append(_min_reduce(hit(_take(g, slots), d_P3), slots))
   if len(parts) == 1:
     return parts[0]
   (t0, i0), (t1, i1) = parts
-  take = t1 < t0                                                    # ties: lower slot (head)
+  take = (t1 < t0) | ((t1 == t0) & (i1 < i0))                      # ties: lower slot
   return jnp.where(take, t1, t0), jnp.where(take, i1, i0)
+
+
+def layout_boxes(cfg: SimConfig) -> np.ndarray:
+  """bool[G]: slots that are boxes in the `sim.scenes` layout (floors, walls, furniture
+  box parts); the first R + W only if cfg has no valid layout (hand-made test scenes)."""
+  first = np.arange(cfg.num_geoms) < cfg.max_rooms + cfg.max_walls
+  try:
+    scenes_lib.check_config(cfg)
+  except ValueError:
+    return first
+  types = scenes_lib.geom_types(cfg)
+  return first | (types == BOX) if types.shape == first.shape else first
 
 
 def cast(scene: Scene, origin: jax.Array, d_P3: jax.Array, n_box: int = 0
@@ -243,7 +263,10 @@ def cast(scene: Scene, origin: jax.Array, d_P3: jax.Array, n_box: int = 0
   d_P3 must be unit vectors (the distance is then metres along the ray). Slots
   [0, n_box) must be boxes (then they take the cheaper box-only test).
   """
-  return _nearest(_geoms(scene, origin), d_P3, n_box)
+  G = scene.geom_type.shape[0]
+  if not 0 <= n_box <= G:
+    raise ValueError(f'n_box must be in [0, G={G}], got {n_box}')
+  return _nearest(_geoms(scene, origin), d_P3, np.arange(G) < n_box)
 
 
 def _normals(scene: Scene, g: _Geoms, d_P3, t_P, gid_P) -> jax.Array:
@@ -288,7 +311,7 @@ def render(scene: Scene, pose: jax.Array, cfg: SimConfig) -> Frame:
                      f'({cfg.num_geoms},) = cfg.num_geoms for one world')
   origin, d_P3 = world_rays(pose, cfg)
   g = _geoms(scene, origin)
-  t_P, gid_P = _nearest(g, d_P3, cfg.max_rooms + cfg.max_walls)
+  t_P, gid_P = _nearest(g, d_P3, layout_boxes(cfg))
   n_P3 = _normals(scene, g, d_P3, t_P, gid_P)
   albedo = scene.geom_rgba[jnp.maximum(gid_P, 0), :3].astype(jnp.float32)
   rgb = shade(albedo, n_P3, d_P3, t_P)

@@ -92,7 +92,7 @@ def test_outputs_written(forward_run):
   from PIL import Image
   out, results = forward_run
   on_disk = json.load(open(os.path.join(out, 'results.json')))
-  assert on_disk['splits'].keys() == {'val_seen', 'val_unseen'} and on_disk['missing_baselines'] == ['seq2seq-rgb']
+  assert on_disk['splits'].keys() == {'val_seen', 'val_unseen'} and on_disk['summaries'] == {}
   md = open(os.path.join(out, 'results.md')).read()
   for s in ('val_seen', 'val_unseen'):
     for r in ('1.0', '3.0'):
@@ -132,7 +132,7 @@ def test_random_baseline_keys():
   draws = np.stack([np.asarray(evaluation._random_prims(keys, t, 0.0)) for t in range(40)])
   assert set(np.unique(draws)) == {1, 2, 3}
   assert (np.asarray(evaluation._random_prims(keys, 0, 1.0)) == STOP).all()
-  with pytest.raises(ValueError, match='seq2seq-rgb'):
+  with pytest.raises(ValueError, match="'seq2seq-rgb' is a trained policy.*--run-dir"):
     evaluation.baseline_policy('seq2seq-rgb')
   with pytest.raises(ValueError, match="'walk'"):
     evaluation.baseline_policy('walk')

@@ -10,7 +10,7 @@ import pytest
 
 from experiments import dagger_loop, pipeline, training
 from experiments import train as train_entry
-from navid_jax import data, model, train_state
+from navid_jax import data, model, tblog, train_state
 
 OVR = dict(sim=dict(max_steps=40),
            train=dict(total_steps=4, warmup_steps=1, eval_every=4, save_every=2, batch_size=2, lr=2e-3),
@@ -48,6 +48,13 @@ def test_collection_training_and_evaluation(runs):
     assert r['episodes'] == 2 and 0 <= r['sr'] <= 1 and np.isfinite(r['ne'])
   assert train_state.all_steps(a)[-1] == 4
   assert any('resumed from step 2' in s for s in logs)
+  # TensorBoard events beside log.jsonl (one file per run: A ran twice), same numbers.
+  sc = tblog.read_scalars(str(b))
+  assert [s for s, _ in sc['train/loss']] == [1, 2, 3, 4]
+  np.testing.assert_allclose([v for _, v in sc['train/loss']], [_losses(b)[k] for k in (1, 2, 3, 4)], rtol=1e-6)
+  assert {'train/answer_acc', 'train/lr', 'train/tok_per_s', 'eval/sr', 'eval/spl', 'eval/ne', 'eval/os'} <= set(sc)
+  assert sc['eval/sr'] == [(4, pytest.approx(res_b['sr']))]
+  assert len([f for f in os.listdir(a) if f.startswith('events.out.tfevents.')]) == 2
 
 
 def test_resume_continues_like_an_uninterrupted_run(runs):
@@ -88,6 +95,8 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
   dc = dagger_loop.DaggerConfig(rounds=1, episodes_per_round=2, steps_per_round=1)
   recs = dagger_loop.run(job, dc, log=lambda s: None)
   assert recs[0]['round'] == 1 and recs[0]['samples_added'] > 0 and recs[0]['train_steps'] == 5
+  sc = tblog.read_scalars(str(a))
+  assert sc['dagger/sr'] == [(5, pytest.approx(recs[0]['sr']))] and sc['dagger/samples_added'][0][1] > 0
   ds = data.Dataset(os.path.join(a, 'data'))
   sh = [s for s in ds.shards if s['id'].startswith('dagger1-')]
   assert sh and sh[0]['rounds'] == [1]

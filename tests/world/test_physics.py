@@ -51,14 +51,22 @@ WORLDS = {
 NAMES = list(WORLDS)
 
 
+N_WALK = 4                                     # extra sampled apartments, forward-heavy walks
+
+
 @pytest.fixture(scope='module')
 def sampled():
   return jax.jit(lambda k: scenes.sample_scene(k, CFG))(jax.random.PRNGKey(7))
 
 
 @pytest.fixture(scope='module')
-def batch(sampled):
-  """All worlds: the synthetic ones above, plus one sampled apartment with a random walk."""
+def walk_scenes():
+  return jax.jit(lambda k: scenes.sample_scenes(k, N_WALK, CFG))(jax.random.PRNGKey(11))
+
+
+@pytest.fixture(scope='module')
+def batch(sampled, walk_scenes):
+  """All worlds: the synthetic ones above, plus sampled apartments with random walks."""
   base = empty_scene(sampled)
   worlds, poses, prims = [], [], []
   for name in NAMES:
@@ -71,6 +79,12 @@ def batch(sampled):
   worlds.append(scenes.scene_to_numpy(sampled))
   poses.append(((room[0] + room[2]) / 2, (room[1] + room[3]) / 2, 0.3))
   prims.append(np.random.RandomState(0).choice([FORWARD, FORWARD, LEFT, RIGHT], T))
+  for i in range(N_WALK):
+    s = jax.tree.map(lambda x: np.asarray(x[i]), walk_scenes)
+    room = s.room_box[0]
+    worlds.append(s)
+    poses.append(((room[0] + room[2]) / 2, (room[1] + room[3]) / 2, 1.1 * i))
+    prims.append(np.random.RandomState(1 + i).choice([FORWARD] * 4 + [LEFT], T))
   stacked = jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *worlds)
   mx = mjcf.put_template(CFG)
 
@@ -83,7 +97,7 @@ def batch(sampled):
 
   out = run(stacked, jnp.asarray(poses, jnp.float32), jnp.asarray(np.array(prims), jnp.int32))
   return dict(worlds=worlds, poses=np.asarray(poses), prims=np.array(prims), out=np.asarray(out),
-              names=NAMES + ['sampled'])
+              names=NAMES + ['sampled'] + [f'walk{i}' for i in range(N_WALK)])
 
 
 def get(batch, name):
@@ -100,9 +114,9 @@ def cpu_rollout(scene, pose, prims):
     if 0 <= p < 4 and np.isfinite(d.qpos[:3]).all():
       cmd = np.asarray(physics.command(jnp.asarray(d.qpos[:3], jnp.float32), p, CFG))
       if np.any(cmd != 0):
-        for _ in range(CFG.substeps):
-          d.qvel[:3] = cmd
-          d.ctrl[:] = cmd
+        for v in np.asarray(physics.substep_velocities(cmd, CFG)):
+          d.qvel[:3] = v
+          d.ctrl[:] = v
           mujoco.mj_step(m, d)
         d.qpos[2] = np.arctan2(np.sin(d.qpos[2]), np.cos(d.qpos[2]))
         d.qvel[:] = 0
@@ -187,6 +201,63 @@ def test_sampled_apartment_stays_inside(batch, sampled):
   assert np.isfinite(p).all()
   size = CFG.apartment_size
   assert (p[:, :2] > CFG.robot_radius).all() and (p[:, :2] < size - CFG.robot_radius).all()
+
+
+def footprint_clearance(scene, xy):
+  """Min over colliding boxes of the 2D distance from xy to the box footprint, minus the
+  robot radius (numpy, independent of sim.physics): < 0 means the base overlaps a box."""
+  s = scenes.scene_to_numpy(scene)
+  out = np.inf
+  for g in mjcf.colliding_slots(CFG):
+    if not s.geom_enabled[g]:
+      continue
+    c, sn = np.cos(s.geom_yaw[g]), np.sin(s.geom_yaw[g])
+    rel = np.asarray(xy, np.float64) - s.geom_pos[g, :2]
+    local = np.array([c * rel[0] + sn * rel[1], -sn * rel[0] + c * rel[1]])
+    e = np.abs(local) - s.geom_size[g, :2]
+    out = min(out, np.linalg.norm(np.maximum(e, 0.0)) + min(e.max(), 0.0))
+  return out - CFG.robot_radius
+
+
+def test_never_inside_furniture_or_walls(batch):
+  """After every primitive of the sampled walks the base overlaps no box by over 1 cm."""
+  walks = ['sampled'] + [f'walk{i}' for i in range(N_WALK)]
+  touching = 0
+  for name in walks:
+    i = batch['names'].index(name)
+    for p in batch['out'][i]:
+      gap = footprint_clearance(batch['worlds'][i], p[:2])
+      assert gap >= -0.01, f'{name}: base {gap:.3f} m inside an obstacle at {p}'
+      touching += gap < 0.02
+  assert touching >= 3, f'walks should reach obstacles; only {touching} poses in contact'
+
+
+def test_contact_boxes_are_the_nearest_obstacles(sampled):
+  """with_contacts picks the K nearest footprints in reach, nearest first; boxes above the
+  robot or out of reach never take a contact box; unused contact boxes are parked."""
+  K, reach = CFG.contact_slots, physics.contact_reach(CFG)
+  gaps = [0.20, 0.16, 0.24, 0.18, 0.22, reach + 0.05]   # footprint distances from the origin
+  def ring(n):
+    s = empty_scene(sampled)
+    for i, g in enumerate(gaps[:n]):             # box i faces the origin from angle 60 i deg
+      a = np.deg2rad(60 * i)
+      s = with_box(s, R + i, ((g + 0.1) * np.cos(a), (g + 0.1) * np.sin(a), 0.5), (0.1, 0.05, 0.5), a)
+    return with_box(s, OBJ0, (0.0, 0.0, 1.6), (0.3, 0.3, 0.2))   # above the capsule: ignored
+  cm = mjcf.put_contact_model(CFG)
+
+  @jax.jit
+  def pick(scene):
+    boxes = physics.obstacles(mjcf.world_model(mjcf.put_template(CFG), scene), CFG)
+    return physics.with_contacts(cm, boxes, jnp.zeros(2), CFG).geom_pos[:K]
+
+  for n in (len(gaps), 2):
+    s = ring(n)
+    want = [R + i for i in np.argsort(gaps[:n]) if gaps[i] <= reach][:K]
+    got = np.asarray(pick(s))
+    np.testing.assert_allclose(got[:len(want)], s.geom_pos[want], atol=1e-6, err_msg=f'{n} boxes')
+    assert (got[len(want):, 2] == scenes.DISABLED_Z).all(), f'{n} boxes: unused contact boxes not parked'
+  assert len([g for g in gaps if g <= reach]) > K          # the first ring overflows K
+  assert mjcf.contact_mjmodel(CFG).ngeom == K + 1
 
 
 def test_world_fields_match_compiled_model(sampled):

@@ -151,6 +151,12 @@ def test_layout_boxes_first_matches_generic(real):
   np.testing.assert_array_equal(np.asarray(g0), np.asarray(g1))
   np.testing.assert_allclose(np.asarray(t0), np.asarray(t1), rtol=1e-6)
   assert (S.geom_types(REAL_CFG)[:REAL_CFG.max_rooms + REAL_CFG.max_walls] == R.BOX).all()
+  # render's split (every layout box slot, furniture parts too) equals the generic path.
+  boxes = R.layout_boxes(REAL_CFG)
+  assert boxes.sum() > REAL_CFG.max_rooms + REAL_CFG.max_walls and not boxes.all()
+  frame = jax.jit(R.render, static_argnames='cfg')(one, jnp.asarray(poses[0]), REAL_CFG)
+  np.testing.assert_array_equal(np.asarray(frame.geom_id).ravel(), np.asarray(g0))
+  np.testing.assert_allclose(np.asarray(frame.depth).ravel(), np.asarray(t0), rtol=1e-6)
 
 
 @pytest.mark.skipif(not RW.warp_available(), reason='warp-lang not installed')
