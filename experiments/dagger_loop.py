@@ -91,7 +91,8 @@ def collect_round(job: training.Job, dc: DaggerConfig, r: int, ds: data.Dataset,
     start = idx[0]
     w = pipeline.worlds('train', idx, job.sim, job.run.seed, qa=True)
     t0 = time.time()
-    roll = pipeline.rollout_agent(ag, state.params, w, job.sim, jax.random.key(1000 * r + start), beta)
+    roll = pipeline.rollout_agent(ag, state.params, w, job.sim, jax.random.key(1000 * r + start), beta,
+                                  mesh=training.job_mesh(job))
     valid = roll['valid']
     query = roll['queried'] & valid
     action = np.where(query, roll['labels'], -1).astype(np.int32)

@@ -12,7 +12,7 @@ and report.html under --out. seq2seq-rgb is the RGB-Seq2Seq baseline of a run di
 written by `python -m experiments.train_seq2seq`. --summaries N (NaVid runs): for episodes
 0..N-1 of each route split, the instruction the model writes for the expert's trajectory
 beside the reference, with corpus BLEU-4 and the share of the route's landmarks it names.
-The logic lives in `experiments/evaluation.py`.
+The logic lives in `experiments/evaluation.py` (summaries: `experiments/summaries.py`).
 A missing or unreadable run directory or checkpoint prints the reason and exits 2.
 """
 from __future__ import annotations

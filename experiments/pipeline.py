@@ -14,7 +14,6 @@ Axis legend: B worlds, T primitive steps (sim max_steps), H = W image size, Wp w
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, NamedTuple, Sequence
 
@@ -201,11 +200,6 @@ def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_br
 
 # ---- agent rollouts (evaluation, DAgger) -------------------------------------------------
 
-@dataclasses.dataclass(frozen=True)
-class RolloutSpec:
-  beta: float = 0.0   # probability that the expert's action is executed at a query
-
-
 def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig):
   """The expert's next language action from `state`: its primitive, repeated while the
   expert (looking ahead in copies of the env) keeps choosing it, at most M -> action index."""
@@ -224,11 +218,13 @@ def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig)
 
 
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(ag, scfg: SimConfig, beta: float):
+def _rollout_fn(ag, scfg: SimConfig):
+  """The jitted rollout of `rollout_agent`; beta is a traced argument (one compile for
+  every DAgger round)."""
   mx, step, observe, expert_setup, expert = _world_fns(scfg)
   cfg = ag.cfg
 
-  def run(params, scenes, eps, ast, key):
+  def run(params, scenes, eps, ast, key, beta):
     state = jax.vmap(lambda s, e: env_lib.reset(s, e, scfg))(scenes, eps)
     occ, fields = expert_setup(scenes, eps)
     b = eps.start.shape[0]
@@ -274,7 +270,7 @@ def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: 
     rows = lambda t, spec: jax.tree.map(lambda _: sharding.NamedSharding(mesh, spec), t)
     ast = jax.device_put(ast, rows(ast, sharding.BATCH)._replace(
         cache=rows(ast.cache, sharding.P(None, sharding.AXES))))
-  out = _rollout_fn(ag, scfg, float(beta))(params, scenes, eps, ast, key)
+  out = _rollout_fn(ag, scfg)(params, scenes, eps, ast, key, jnp.float32(beta))
   out['metrics_mean'] = _masked_mean(out['metrics'], b)
   out = sharding.to_host(out)
   return {k: v if k == 'metrics_mean' else jax.tree.map(lambda x: x[:b], v) for k, v in out.items()}

@@ -24,7 +24,7 @@ scoring, or greedy decoding + the regex parser), the queue filled, one primitive
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -309,9 +309,11 @@ class Agent:
     return action.astype(jnp.int32)
 
   def _greedy(self, params, cache, slots, logits_last, t, pos_last, need, key):
-    """Free decoding of La tokens with the KV cache (greedy, or sampled with temperature)."""
-    b = t.shape[0]
-    eos = self.tp.eos_id
+    """Free decoding of at most La tokens with the KV cache (greedy, or sampled with
+    temperature). The loop ends when every row has ended (EOS) and never runs the LLM on
+    the last token it picks: an 8-token answer costs 7 one-token passes, not La."""
+    b, la = t.shape[0], self.La
+    eos, pad = self.tp.eos_id, self.tp.pad_id
 
     def pick(lg, k):
       lg = jnp.where(jnp.arange(lg.shape[-1]) < self.tok.vocab_size, lg, -jnp.inf)  # real ids only
@@ -319,22 +321,18 @@ class Agent:
         return jax.random.categorical(k, lg / self.acfg.temperature, axis=-1).astype(jnp.int32)
       return jnp.argmax(lg, -1).astype(jnp.int32)
 
-    def body(carry, i):
-      cache, slots, lg, ended = carry
-      tok = jnp.where(ended, self.tp.pad_id, pick(lg, jax.random.fold_in(key, i)))
-      real = need & ~ended
+    def forward(i, tok, real, cache, slots):
       meta = TokenMeta(tok[:, None], None, None, None, jnp.where(real, BRANCH, PAD)[:, None],
                        t[:, None], t[:, None], -jnp.ones((b, 1), jnp.int32), (pos_last + 1 + i)[:, None],
                        None, None)
       emb = llm.embed(params['llm'], tok[:, None], self.cfg.compute_dtype)
       hidden, cache, slots = self._run(params, cache, slots, meta, emb,
                                        jnp.full((b, 1), self.ans0 + i, jnp.int32))
-      lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden)[:, 0]
-      return (cache, slots, lg, ended | (tok == eos)), tok
+      return (cache, slots), llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden)[:, 0]
 
-    (cache, slots, _, _), toks = jax.lax.scan(body, (cache, slots, logits_last, ~need),
-                                              jnp.arange(self.La))
-    return toks.T, cache, slots
+    toks, (cache, slots) = decode(logits_last, lambda i, tok, real, cs: forward(i, tok, real, *cs),
+                                  (cache, slots), la, ~need, eos, pad, pick, key)
+    return toks, cache, slots
 
   def _parse_host(self, answer_BL) -> np.ndarray:
     out = []
@@ -348,3 +346,25 @@ class Agent:
       a = actions.parse(self.tok.decode([int(i) for i in row]), self.cfg.actions)
       out.append(actions.action_index(a, self.cfg.actions) if actions.is_valid(a, self.cfg.actions) else -1)
     return np.asarray(out, np.int32)
+
+
+def decode(logits_BV: jax.Array, forward: Callable, carry: Any, length: int, ended_B: jax.Array,
+           eos_id: int, pad_id: int, pick: Callable, key: jax.Array) -> tuple[jax.Array, Any]:
+  """Token-by-token decoding shared by the agent and the NaVid-style baseline benchmark.
+  `pick(logits, key) -> ids[B]`; `forward(i, tok[B], real[B], carry) -> (carry, logits)`
+  runs the LLM on token i (rows with real=False write padding). Rows already ended give
+  pad_id. Stops once every row has emitted eos_id (or after `length` tokens) and never
+  runs the LLM on the last token picked. Returns (ids[B, length], carry)."""
+  b = ended_B.shape[0]
+
+  def body(c):
+    i, carry, lg, ended, toks = c
+    tok = jnp.where(ended, pad_id, pick(lg, jax.random.fold_in(key, i)))
+    done = ended | (tok == eos_id)
+    carry, lg = jax.lax.cond((i + 1 < length) & ~jnp.all(done),
+                             lambda cr: forward(i, tok, ~ended, cr), lambda cr: (cr, lg), carry)
+    return i + 1, carry, lg, done, toks.at[:, i].set(tok)
+
+  init = (jnp.int32(0), carry, logits_BV, ended_B, jnp.full((b, length), pad_id, jnp.int32))
+  _, carry, _, _, toks = jax.lax.while_loop(lambda c: (c[0] < length) & ~jnp.all(c[3]), body, init)
+  return toks, carry

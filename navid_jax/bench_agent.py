@@ -156,7 +156,8 @@ def rewind(state: agent_lib.AgentState, t: int) -> agent_lib.AgentState:
 def baseline_fn(bench: _Bench) -> Callable:
   """jit: (params, frames u8[1,F,H,W,3], ids, mask, meta [1,T]) -> (action i32[1], answer).
   Every frame re-encoded, the whole sequence prefilled into an empty cache of T + La slots,
-  then La greedy tokens and the host parser: what the public NaVid code does per query."""
+  then greedy tokens by the agent's own `decode` loop and the host parser: what the public
+  NaVid code does per query."""
   cfg, ag = bench.cfg, bench.agents['greedy']
   la, dt, pad_id, eos = ag.La, cfg.compute_dtype, ag.tp.pad_id, ag.tp.eos_id
   vocab = bench.tok.vocab_size
@@ -178,11 +179,9 @@ def baseline_fn(bench: _Bench) -> Callable:
                                    jnp.arange(t)[None], dtype=dt, return_logits=False)
     lg = llm.logits_from_hidden(params['llm'], cfg.llm, hidden[:, -1:])[:, 0]
 
-    def body(carry, i):
-      cache, kind, lg, ended = carry
-      lg = jnp.where(jnp.arange(lg.shape[-1]) < vocab, lg, -jnp.inf)
-      tok = jnp.where(ended, pad_id, jnp.argmax(lg, -1).astype(jnp.int32))
-      kind = kind.at[:, t + i].set(jnp.where(ended, PAD, BRANCH))
+    def forward(i, tok, real, carry):
+      cache, kind = carry
+      kind = kind.at[:, t + i].set(jnp.where(real, BRANCH, PAD))
       one = jnp.ones((1, 1), jnp.int32)
       q = TokenMeta(None, None, None, None, kind[:, t + i][:, None], h * one, 0 * one, -one,
                     (pos_last + 1 + i)[:, None], None, None)
@@ -190,11 +189,12 @@ def baseline_fn(bench: _Bench) -> Callable:
       _, hid, cache = llm.forward(params['llm'], cfg.llm, llm.embed(params['llm'], tok[:, None], dt),
                                   q.pos, m, cache, jnp.full((1, 1), t + i, jnp.int32), dtype=dt,
                                   return_logits=False)
-      lg = llm.logits_from_hidden(params['llm'], cfg.llm, hid)[:, 0]
-      return (cache, kind, lg, ended | (tok == eos)), tok
+      return (cache, kind), llm.logits_from_hidden(params['llm'], cfg.llm, hid)[:, 0]
 
-    _, toks = jax.lax.scan(body, (cache, kind, lg, jnp.zeros((1,), bool)), jnp.arange(la))
-    answer = toks.T
+    pick = lambda lg, _: jnp.argmax(jnp.where(jnp.arange(lg.shape[-1]) < vocab, lg, -jnp.inf),
+                                    -1).astype(jnp.int32)
+    answer, _ = agent_lib.decode(lg, forward, (cache, kind), la, jnp.zeros((1,), bool), eos, pad_id,
+                                 pick, jax.random.key(0))
     action = jax.pure_callback(ag._parse_host, jax.ShapeDtypeStruct((1,), jnp.int32), answer)
     return action, answer
 
@@ -237,7 +237,8 @@ def get_bench(args, cfg: NaVidConfig, param_dtype: str | None) -> _Bench:
 
 def step_costs(bench: _Bench, peak_flops: float, bandwidth: float) -> dict[str, dict[str, float]]:
   """Per-mode lower bounds of one query step of ours: LLM passes (each reads every LLM
-  weight once: append, suffix, then the candidates or La decode steps), tokens through
+  weight once: one pass over append + suffix (+ candidates), then up to La - 1 decode
+  steps for greedy), tokens through
   the LLM, and the approximate matmul FLOPs (2 x weights x tokens; attention left out)
   as times at `bandwidth` B/s and `peak_flops` FLOP/s."""
   cfg, ag, p = bench.cfg, bench.agents['candidates'], bench.params
@@ -249,8 +250,10 @@ def step_costs(bench: _Bench, peak_flops: float, bandwidth: float) -> dict[str, 
   llm_bytes = param_bytes(p['llm'])
   other_bytes = param_bytes(p) - llm_bytes
   out = {}
-  modes = (('greedy', 2 + ag.La, ag.nh + ag.Ls + ag.La, 1 + ag.La),  # append, suffix, La decodes
-           ('candidates', 3, ag.nh + ag.Ls + ag.A * ag.La, 1 + ag.A * ag.La))  # append, suffix, A*La
+  # The query is one LLM pass over [history append, suffix, (A*La candidates)]; greedy then
+  # runs at most La - 1 one-token decode passes (none on the last token picked).
+  modes = (('greedy', ag.La, ag.nh + ag.Ls + ag.La - 1, ag.La),
+           ('candidates', 1, ag.nh + ag.Ls + ag.A * ag.La, 1 + ag.A * ag.La))
   for mode, passes, tokens, logit_tokens in modes:
     flops = 2 * body * tokens + 2 * head * logit_tokens + vis_flops
     out[mode] = dict(llm_passes=passes, llm_tokens=tokens, flops=float(flops),

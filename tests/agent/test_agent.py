@@ -167,3 +167,29 @@ def test_bad_input_raises_clear_errors(setup):
     agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=10_000))
   with pytest.raises(ValueError, match='decode'):
     agent_lib.AgentConfig(decode='beam')
+
+
+def test_decode_stops_at_eos_and_skips_the_last_forward():
+  """agent.decode: rows that end give pad; the loop stops once all rows ended; the LLM
+  (here a toy forward that counts its calls) never runs on the last token picked."""
+  eos, pad, v = 1, 0, 8
+  # Row 0 emits 5, 6, eos; row 1 emits 4, eos; forward i returns the logits for token i + 1.
+  plan = jnp.array([[5, 6, eos, 3, 3], [4, eos, 3, 3, 3]])
+  onehot = lambda ids: jax.nn.one_hot(ids, v) * 10.0
+  pick = lambda lg, _: jnp.argmax(lg, -1).astype(jnp.int32)
+
+  def forward(i, tok, real, calls):
+    return calls + 1, onehot(plan[:, i + 1])
+
+  run = jax.jit(lambda: agent_lib.decode(onehot(plan[:, 0]), forward, jnp.int32(0), 5,
+                                         jnp.zeros((2,), bool), eos, pad, pick, jax.random.key(0)))
+  toks, calls = run()
+  np.testing.assert_array_equal(toks, [[5, 6, eos, pad, pad], [4, eos, pad, pad, pad]])
+  assert int(calls) == 2  # forwards on tokens 0 and 1; token 2 (the last eos) is not run
+  # A row that is ended from the start gives only padding; no eos: all `length` tokens, length-1 calls.
+  same = onehot(jnp.array([3, 3]))
+  toks, calls = jax.jit(lambda: agent_lib.decode(same, lambda i, t, r, c: (c + 1, same), jnp.int32(0), 4,
+                                                 jnp.array([False, True]), eos, pad, pick,
+                                                 jax.random.key(0)))()
+  np.testing.assert_array_equal(toks, [[3, 3, 3, 3], [pad] * 4])
+  assert int(calls) == 3

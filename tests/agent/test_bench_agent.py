@@ -51,8 +51,8 @@ def test_cache_and_floor_recorded(result):
   params = model.abstract_params(PRESETS['tiny'])
   assert f['param_bytes'] == bench_navid.param_bytes(params)
   assert f['floor_ms'] == pytest.approx(f['param_bytes'] / 3.0e12 * 1e3)
-  assert f['ours']['candidates']['llm_passes'] == 3
-  assert f['ours']['greedy']['llm_passes'] == 2 + c['La']
+  assert f['ours']['candidates']['llm_passes'] == 1  # append + suffix + candidates in one pass
+  assert f['ours']['greedy']['llm_passes'] == c['La']  # that pass + at most La - 1 decode steps
 
 
 def test_summary_figures():

@@ -1,4 +1,4 @@
-"""Trajectory summaries (`experiments.evaluation`: the paper's instruction reasoning): the
+"""Trajectory summaries (`experiments.summaries`: the paper's instruction reasoning): the
 cached greedy decoder equals the packed training forward, landmark matching, the report
 sections and the argument checks. The end-to-end run on a checkpoint is in
 test_evaluate.py::test_agent_rollout."""
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluate, evaluation, pipeline
+from experiments import evaluate, evaluation, pipeline, summaries
 from navid_jax import agent as agent_lib
 from navid_jax import bleu, model, sequence
 from sim.config import get_sim_config
@@ -31,7 +31,7 @@ def test_decoder_equals_packed_forward():
   f, la = 5, 4 * cfg.max_answer_len   # describe_trajectories' default length: shared with the next test
   frames = np.asarray(jax.random.randint(jax.random.key(3), (2, f, 32, 32, 3), 0, 256), np.uint8)
   lengths = [5, 3]
-  texts, toks = evaluation.describe_trajectories(params, cfg, tok, frames, lengths)
+  texts, toks = summaries.describe_trajectories(params, cfg, tok, frames, lengths)
   tp = sequence.Template.build(tok, cfg)
   prompt = tp.text_prompt(tok, sequence.REASON_PROMPT)
   ins = tok.encode_instruction(sequence.REASON_PROMPT, cfg.max_instruction_len)
@@ -54,7 +54,7 @@ def test_decoder_equals_packed_forward():
     assert texts[b] == tok.decode(want).strip()
   assert generated >= 4   # not a trivial immediate </s>
   with pytest.raises(ValueError, match='trajectory 1 has length 6; expected 1..5'):
-    evaluation.describe_trajectories(params, cfg, tok, frames, [5, 6])
+    summaries.describe_trajectories(params, cfg, tok, frames, [5, 6])
 
 
 def test_trajectory_summaries(monkeypatch):
@@ -67,9 +67,9 @@ def test_trajectory_summaries(monkeypatch):
   frames = np.asarray(jax.random.randint(jax.random.key(3), (2, 5, 32, 32, 3), 0, 256), np.uint8)
   monkeypatch.setattr(pipeline, 'collect_oracle', lambda w, s: dict(frames=frames, lengths=np.array([5, 3])))
   policy = evaluation.Policy('navid', 'agent', agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60)), params)
-  sm = evaluation.trajectory_summaries(policy, 'val_seen', 2, scfg)
+  sm = summaries.trajectory_summaries(policy, 'val_seen', 2, scfg)
   w = pipeline.worlds('val_seen', [0, 1], scfg)
-  texts, _ = evaluation.describe_trajectories(params, cfg, tok, frames, [5, 3])
+  texts, _ = summaries.describe_trajectories(params, cfg, tok, frames, [5, 3])
   assert [e['reference'] for e in sm['entries']] == w.texts and [e['generated'] for e in sm['entries']] == texts
   assert [e['expert_steps'] for e in sm['entries']] == [5, 3]
   assert sm['landmarks'] == sum(len(e['landmarks']) for e in sm['entries']) >= 2
@@ -85,13 +85,13 @@ def test_landmarks_of_the_route():
   w = pipeline.worlds('val_seen', [0, 1], scfg)
   s_np, e_np = jax.device_get((w.scenes, w.episodes))
   for b in range(2):
-    lms = evaluation.route_landmarks(type(s_np)(*(x[b] for x in s_np)), type(e_np)(*(x[b] for x in e_np)))
+    lms = summaries.route_landmarks(type(s_np)(*(x[b] for x in s_np)), type(e_np)(*(x[b] for x in e_np)))
     assert lms and len(set(lms)) == len(lms)
-    cat, col = evaluation.landmarks_named(w.texts[b], lms)
+    cat, col = summaries.landmarks_named(w.texts[b], lms)
     assert all(cat) and all(col), (w.texts[b], lms)
   lms = [('red', 'chair'), ('blue', 'tv')]
-  assert evaluation.landmarks_named('Walk to the chair, then the BLUE TV.', lms) == ([True, True], [False, True])
-  assert evaluation.landmarks_named('pass the armchair and the tvs', lms) == ([False, False], [False, False])
+  assert summaries.landmarks_named('Walk to the chair, then the BLUE TV.', lms) == ([True, True], [False, True])
+  assert summaries.landmarks_named('pass the armchair and the tvs', lms) == ([False, False], [False, False])
 
 
 def _results():
@@ -125,6 +125,6 @@ def test_summaries_need_a_navid_agent(tmp_path, capsys):
   with pytest.raises(ValueError, match="summaries=2: expected 0, or >= 1 with a NaVid agent \\(not 'forward'\\)"):
     evaluation.run_evaluation(evaluation.baseline_policy('forward'), scfg, str(tmp_path), summaries=2)
   with pytest.raises(ValueError, match='need a NaVid agent'):
-    evaluation.trajectory_summaries(evaluation.baseline_policy('expert'), 'val_seen', 1, scfg)
+    summaries.trajectory_summaries(evaluation.baseline_policy('expert'), 'val_seen', 1, scfg)
   assert evaluate.main(['--baseline', 'expert', '--summaries', '2']) == 2
   assert '--summaries 2' in capsys.readouterr().err
