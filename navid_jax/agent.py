@@ -78,8 +78,14 @@ class AgentConfig:
   # 'mean' = total / length-normalised token log-likelihood. 'sum' makes an under-trained
   # model always answer the shortest sentence ('stop'); 'trie' equals it once trained.
   score: str = 'trie'
+  # Instruction tokens the LLM's query suffix has room for (0 = model.max_instruction_len).
+  # The suffix is padded to this, so sizing it to the instructions in use (e.g. 64 for R2R
+  # with a 256-token model limit) shrinks every query's LLM pass; longer ones are refused.
+  suffix_instruction_len: int = 0
 
   def __post_init__(self):
+    if self.suffix_instruction_len < 0:
+      raise ValueError(f'suffix_instruction_len must be >= 0, got {self.suffix_instruction_len}')
     if self.decode not in ('candidates', 'greedy'):
       raise ValueError(f"decode must be 'candidates' or 'greedy', got {self.decode!r}")
     if self.score not in actions.SCORE_MODES:
@@ -97,7 +103,11 @@ class Agent:
     self.tp = sequence.Template.build(tokenizer, cfg)
     tp = self.tp
     self.P, self.C, self.nh, self.nc = tp.P, tp.capacity, tp.nh, tp.nc
-    self.Ls = sequence.suffix_capacity(tp, cfg.max_instruction_len)
+    if agent_cfg.suffix_instruction_len > cfg.max_instruction_len:
+      raise ValueError(f'suffix_instruction_len={agent_cfg.suffix_instruction_len} exceeds the model\'s '
+                       f'max_instruction_len={cfg.max_instruction_len}')
+    self.lq_sfx = agent_cfg.suffix_instruction_len or cfg.max_instruction_len
+    self.Ls = sequence.suffix_capacity(tp, self.lq_sfx)
     ids, mask, _ = actions.candidate_batch(tokenizer, cfg.actions, cfg.max_answer_len)
     self.cand_ids, self.cand_mask = jnp.asarray(ids), jnp.asarray(mask)
     self.cand_sib = jnp.asarray(actions.candidate_siblings(ids, mask))
@@ -136,6 +146,10 @@ class Agent:
       if len(ins) > lq:
         raise ValueError(f'instruction {b} has {len(ins)} tokens, more than max_instruction_len '
                          f'{lq}; encode it with Tokenizer.encode_instruction(text, {lq})')
+      if len(ins) > self.lq_sfx:
+        raise ValueError(f'instruction {b} has {len(ins)} tokens, more than the agent\'s '
+                         f'suffix_instruction_len {self.lq_sfx}; raise it (up to {lq}) or encode the '
+                         f'instruction with Tokenizer.encode_instruction(text, {self.lq_sfx})')
       ids[b, :len(ins)], msk[b, :len(ins)] = ins, True
       sfx.append(sequence.query_suffix(self.tp, self.tp.nav_prompt(ins), self.Ls))
     sfx = sequence.stack(sfx)

@@ -88,13 +88,17 @@ class Recorder(list):
 class _Bench:
   """One preset's model, tokenizer and agents, with donated act() calls."""
 
-  def __init__(self, cfg: NaVidConfig, param_dtype: str, max_steps: int, seed: int = 0):
+  def __init__(self, cfg: NaVidConfig, param_dtype: str, max_steps: int, seed: int = 0,
+               suffix_instruction_len: int = 0):
     self.cfg = cfg
     self.key = jax.random.key(seed)
     self.params = random_navid_params(cfg, self.key, param_dtype)
     self.tok = bench_tokenizer(cfg.llm.vocab_size)
     self.ins = self.tok.encode_instruction(BENCH_INSTRUCTION, cfg.max_instruction_len)
-    self.agents = {d: agent_lib.Agent(cfg, self.tok, agent_lib.AgentConfig(decode=d, max_steps=max_steps))
+    if suffix_instruction_len < 0:  # fit the benchmark instruction, rounded up to 16 tokens
+      suffix_instruction_len = min(cfg.max_instruction_len, -(-len(self.ins) // 16) * 16)
+    self.agents = {d: agent_lib.Agent(cfg, self.tok, agent_lib.AgentConfig(
+        decode=d, max_steps=max_steps, suffix_instruction_len=suffix_instruction_len))
                    for d in ('candidates', 'greedy')}
     self.step = {d: jax.jit(a.act_fn, donate_argnums=1) for d, a in self.agents.items()}
     s = cfg.vision.image_size
@@ -227,11 +231,12 @@ def get_bench(args, cfg: NaVidConfig, param_dtype: str | None) -> _Bench:
   """One `_Bench` per (config, weight dtype) in a run, so compiled steps are shared."""
   pdt = param_dtype or ('float32' if cfg.dtype == 'float32' else cfg.dtype)
   max_steps = max(max(args.hist or [1]), args.scan_steps) + 16
-  k = (cfg, pdt, max_steps)
+  sil = getattr(args, 'suffix_instruction_len', 0)
+  k = (cfg, pdt, max_steps, sil)
   if k not in _BENCHES:
     _BENCHES.clear()  # one model on the device at a time
     gc.collect()
-    _BENCHES[k] = _Bench(cfg, pdt, max_steps)
+    _BENCHES[k] = _Bench(cfg, pdt, max_steps, suffix_instruction_len=sil)
   return _BENCHES[k]
 
 
@@ -441,6 +446,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
   ap.add_argument('--batches', type=int, nargs='*', default=[1, 8, 64],
                   help='concurrent episodes (empty: skip the throughput section)')
   ap.add_argument('--scan-steps', type=int, default=32, help='act() calls per scan in the throughput rows')
+  ap.add_argument('--suffix-instruction-len', type=int, default=0,
+                  help="the agent's query-suffix room for instruction tokens (AgentConfig."
+                       "suffix_instruction_len): 0 = the model's max_instruction_len, -1 = the "
+                       'benchmark instruction rounded up to 16')
   ap.add_argument('--iters', type=int, default=10)
   ap.add_argument('--warmup', type=int, default=2)
   ap.add_argument('--bandwidth', type=float, default=3.0e12, help='memory bandwidth for the floor, B/s')

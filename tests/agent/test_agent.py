@@ -89,6 +89,28 @@ def test_candidate_scores_equal_from_scratch(setup):
   assert int(info.action[0]) == int(np.argmax(scores))
 
 
+def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):
+  """AgentConfig.suffix_instruction_len shrinks the padded query suffix (and the cache), not
+  what the agent computes; an instruction longer than it is refused before anything runs."""
+  tok, cfg, params, ag, instr, frames, forced = setup
+  _, infos, prims = batched
+  n = max(len(i) for i in instr)
+  assert n < cfg.max_instruction_len
+  short = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, suffix_instruction_len=n))
+  assert short.Ls < ag.Ls and short.S < ag.S
+  _, infos_s, prims_s = _run(short, params, instr, frames, forced, [0, 1, 2])
+  np.testing.assert_array_equal(prims_s, prims)
+  for t in range(F):
+    np.testing.assert_array_equal(infos_s[t].queried, infos[t].queried)
+    q = np.asarray(infos[t].queried)
+    np.testing.assert_allclose(infos_s[t].logits[q], infos[t].logits[q], atol=1e-4)
+  acfg = lambda n: agent_lib.AgentConfig(max_steps=60, suffix_instruction_len=n)
+  with pytest.raises(ValueError, match='suffix_instruction_len 3'):
+    agent_lib.Agent(cfg, tok, acfg(3)).reset(params, instr)
+  with pytest.raises(ValueError, match='exceeds the model'):
+    agent_lib.Agent(cfg, tok, acfg(cfg.max_instruction_len + 1))
+
+
 def test_batched_equals_one_by_one(setup, batched):
   tok, cfg, params, ag, instr, frames, forced = setup
   _, infos, prims = batched
