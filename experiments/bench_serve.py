@@ -48,14 +48,6 @@ class NonStopAgent(agent_lib.Agent):
     return super().act_fn(params, state, frame_BHW3, key, 1 + state.t % (self.A - 1))
 
 
-def fitting_instruction(tok, max_len: int, text: str = BENCH_INSTRUCTION) -> str:
-  """`text` with leading words dropped until it fits max_len tokens (the server refuses longer)."""
-  words = text.split()
-  while len(words) > 1 and len(tok.encode(' '.join(words))) > max_len:
-    words = words[1:]
-  return ' '.join(words)
-
-
 def _client_loop(url: str, instruction: str, frames: list[bytes], steps: int, barrier: threading.Barrier,
                  out: dict):
   c = robot_client.Client(url)
@@ -177,7 +169,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
   th.start()
   rows = []
   try:
-    ins = fitting_instruction(tok, cfg.max_instruction_len)
+    ins = BENCH_INSTRUCTION   # past max_instruction_len tokens the server keeps the end, as bench agent does
     measure(srv.url, mgr, 1, 2, frames, ins)   # untimed: first requests, connections, session reset path
     for c in args.concurrency:
       row = dict(measure(srv.url, mgr, c, args.steps, frames, ins), preset=args.preset, dtype=cfg.dtype)

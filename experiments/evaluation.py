@@ -161,6 +161,17 @@ def resolve_step(run_dir: str, checkpoint: str | int, writer: str = 'python -m e
   return s
 
 
+def _read(read, what: str, expected: str):
+  """read(); a missing file stays FileNotFoundError, anything else unreadable becomes a
+  ValueError naming `what` and `expected`."""
+  try:
+    return read()
+  except FileNotFoundError:
+    raise
+  except Exception as e:
+    raise ValueError(f'{what} unreadable ({type(e).__name__}: {str(e)[:300]}); expected {expected}') from e
+
+
 def _restore_params(path: str, step: int, template, where: str):
   """Params of a committed step (ValueError naming `where` if unreadable or non-finite)."""
   try:
@@ -186,14 +197,9 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
                      f'--baseline seq2seq-rgb --run-dir {path} (load_seq2seq)')
   step = resolve_step(path, checkpoint)
   where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
-  try:
-    mcfg, tcfg = train_state.load_run_config(path, step)
-    tok = train_state.load_tokenizer(path, step)
-  except FileNotFoundError:
-    raise
-  except Exception as e:
-    raise ValueError(f'{where}: saved config or tokenizer unreadable ({type(e).__name__}: '
-                     f'{str(e)[:300]}); expected the JSON items written by train_state.save') from e
+  mcfg, tcfg, tok = _read(
+      lambda: (*train_state.load_run_config(path, step), train_state.load_tokenizer(path, step)),
+      f'{where}: saved config or tokenizer', 'the JSON items written by train_state.save')
   scfg = sim_config_for(mcfg, preset, max_steps)
   params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
   ag = agent_lib.Agent(mcfg, tok, agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps))
@@ -220,17 +226,13 @@ def load_seq2seq(run_dir: str, checkpoint: str | int = 'best', preset: str | Non
                             f'expected one written by {writer} --run-dir DIR')
   step = resolve_step(path, checkpoint, writer)
   where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
-  try:
+  def read():
     with open(marker, encoding='utf-8') as f:
       blob = json.load(f)
-    cfg = train_state.config_from_dict(s2s_lib.Seq2SeqConfig, blob['model'])
-    tcfg = train_state.config_from_dict(train_state.TrainConfig, blob['train'])
-    tok = train_state.load_tokenizer(path, step)
-  except FileNotFoundError:
-    raise
-  except Exception as e:
-    raise ValueError(f'{marker!r} or the tokenizer of {where} unreadable ({type(e).__name__}: {str(e)[:300]}); '
-                     f'expected the JSON written by {writer}') from e
+    return (train_state.config_from_dict(s2s_lib.Seq2SeqConfig, blob['model']),
+            train_state.config_from_dict(train_state.TrainConfig, blob['train']),
+            train_state.load_tokenizer(path, step))
+  cfg, tcfg, tok = _read(read, f'{marker!r} or the tokenizer of {where}', f'the JSON written by {writer}')
   scfg = sim_config_for(cfg, preset, max_steps)
   params = _restore_params(path, step, s2s_lib.abstract_train_state(cfg, tcfg), where)
   return seq2seq_policy(cfg, tok, params, dict(run_dir=path, step=step, checkpoint=str(checkpoint))), scfg

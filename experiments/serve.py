@@ -30,6 +30,7 @@ from navid_jax.serving import ServeError
 _DRAIN_LIMIT = 64 * 2**20   # a too-large body up to this size is read and dropped, so the
                             # client sees the 413 instead of a connection reset
 _SESSION = re.compile(r'^/sessions/([^/]+)(/step|/frames)?$')
+_FIXED = {'/health': 'GET', '/openapi.json': 'GET', '/sessions': 'POST'}   # path -> its one method
 
 _ERROR = {'$ref': '#/components/schemas/Error'}
 _IMAGE_BODY = {'required': True, 'description': 'One RGB frame, any size (the largest centred square '
@@ -208,8 +209,8 @@ class Handler(BaseHTTPRequestHandler):
     try:
       if method in ('GET', 'DELETE') and self.headers.get('Content-Length', '0') != '0':
         self._body()   # read and ignored, so the next request on this connection parses
-      if path in ('/health', '/openapi.json', '/sessions'):
-        allowed = {'/health': 'GET', '/openapi.json': 'GET', '/sessions': 'POST'}[path]
+      if path in _FIXED:
+        allowed = _FIXED[path]
         if method != allowed:
           raise ServeError(405, f'{method} {path} not allowed; use {allowed}')
         if path == '/health':
@@ -267,8 +268,7 @@ class Handler(BaseHTTPRequestHandler):
 
 
 def _allow(path: str) -> str:
-  return {'/health': 'GET', '/openapi.json': 'GET', '/sessions': 'POST'}.get(
-      path, 'POST' if path.endswith(('/step', '/frames')) else 'GET, DELETE')
+  return _FIXED.get(path, 'POST' if path.endswith(('/step', '/frames')) else 'GET, DELETE')
 
 
 class Server(ThreadingHTTPServer):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import pipeline
+from navid_jax import agent as agent_lib
 from navid_jax import bleu, llm, model, sequence
 from navid_jax.config import NaVidConfig
 from sim import instructions as instr_lib
@@ -66,19 +67,19 @@ def _describe_fn(cfg: NaVidConfig, max_answer: int, eos: int, pad: int, vocab: i
                                    cache, write, dtype=dt, return_logits=False)
     lg = llm.logits_from_hidden(params['llm'], cfg.llm, jnp.take_along_axis(hidden, (a0 - 1)[:, None, None], 1))
 
-    def body(carry, i):
-      cache, lg, ended = carry
-      lg = jnp.where(jnp.arange(lg.shape[-1]) < vocab, lg, -jnp.inf)   # real ids only
-      tok = jnp.where(ended, pad, jnp.argmax(lg, -1).astype(jnp.int32))
+    def forward(i, tok, real, cache):
       slot = (a0 + i)[:, None]
       q = sequence.TokenMeta(*[jnp.take_along_axis(jnp.asarray(x), slot, 1) for x in meta])
       # The token overwrites its placeholder's keys/values, then attends (mask: meta's rules).
       _, h, cache = llm.forward(params['llm'], cfg.llm, llm.embed(params['llm'], tok[:, None], dt), q.pos,
                                 sequence.attention_mask(q, meta, c), cache, slot, dtype=dt, return_logits=False)
-      return (cache, llm.logits_from_hidden(params['llm'], cfg.llm, h)[:, 0], ended | (tok == eos)), tok
+      return cache, llm.logits_from_hidden(params['llm'], cfg.llm, h)[:, 0]
 
-    _, toks = jax.lax.scan(body, (cache, lg[:, 0], jnp.zeros((b,), bool)), jnp.arange(max_answer))
-    return toks.T
+    pick = lambda lg, _: jnp.argmax(jnp.where(jnp.arange(lg.shape[-1]) < vocab, lg, -jnp.inf),
+                                    -1).astype(jnp.int32)   # real ids only
+    toks, _ = agent_lib.decode(lg[:, 0], forward, cache, max_answer, jnp.zeros((b,), bool), eos, pad,
+                               pick, jax.random.key(0))
+    return toks
   return jax.jit(run)
 
 
@@ -105,8 +106,7 @@ def describe_trajectories(params, cfg: NaVidConfig, tok, frames_BFHW3: np.ndarra
   toks = np.asarray(fn(params, jax.tree.map(jnp.asarray, meta), jnp.asarray(frames), ids, msk, a0))
   texts = []
   for row in toks.tolist():
-    row = row[:row.index(tp.eos_id)] if tp.eos_id in row else row
-    texts.append(tok.decode(row).strip())
+    texts.append(tok.decode(agent_lib.until_eos(row, tp.eos_id)).strip())
   return texts, toks
 
 

@@ -351,15 +351,19 @@ class Agent:
   def _parse_host(self, answer_BL) -> np.ndarray:
     out = []
     for row in np.asarray(answer_BL):
-      row = list(row)
-      if self.tp.eos_id in row:
-        row = row[:row.index(self.tp.eos_id)]
+      row = until_eos(row, self.tp.eos_id)
       if any(i < 0 or i >= self.tok.vocab_size for i in row):
         out.append(-1)
         continue
       a = actions.parse(self.tok.decode([int(i) for i in row]), self.cfg.actions)
       out.append(actions.action_index(a, self.cfg.actions) if actions.is_valid(a, self.cfg.actions) else -1)
     return np.asarray(out, np.int32)
+
+
+def until_eos(ids: Sequence[int], eos_id: int) -> list[int]:
+  """Answer token ids up to (not including) the first eos_id (all of them if none)."""
+  ids = [int(i) for i in ids]
+  return ids[:ids.index(eos_id)] if eos_id in ids else ids
 
 
 def decode(logits_BV: jax.Array, forward: Callable, carry: Any, length: int, ended_B: jax.Array,

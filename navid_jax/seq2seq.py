@@ -28,7 +28,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from navid_jax import train_state
 
@@ -287,12 +286,7 @@ def train_step(state: train_state.TrainState, batch: Batch, coef: jax.Array, cfg
   """One AdamW update (`train_state.train_step`'s contract: a non-finite loss or gradient
   leaves the state unchanged and reports finite=False). coef: the inflection weight."""
   (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, cfg, batch, coef)
-  grad_norm = optax.tree.norm(grads)
-  finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-  updates, opt = train_state.make_optimizer(tcfg, state.params).update(grads, state.opt_state, state.params)
-  new = train_state.TrainState(state.step + 1, optax.apply_updates(state.params, updates), opt, state.rng)
-  new = jax.lax.cond(finite, lambda: new, lambda: state)
-  return new, dict(metrics, grad_norm=grad_norm, lr=train_state.lr_schedule(tcfg)(state.step), finite=finite)
+  return train_state.apply_gradients(state, loss, grads, metrics, tcfg)
 
 
 def jit_train_step(cfg: Seq2SeqConfig, tcfg: train_state.TrainConfig):

@@ -221,8 +221,8 @@ class SessionManager:
     self._key = jax.random.key(cfg.seed)
     self._tick = jax.jit(self._tick_fn, donate_argnums=(1,))
     self._join = jax.jit(self._join_fn, donate_argnums=(0,))
-    dummy = agent.tok.encode_instruction('go', agent.cfg.max_instruction_len)
-    row = agent.reset(params, [dummy])
+    self._dummy_ids = agent.tok.encode_instruction('go', agent.cfg.max_instruction_len)
+    row = agent.reset(params, [self._dummy_ids])
     full = _rows(lambda ax, x: jnp.repeat(x, cfg.max_batch, axis=ax), row)
     self.state = full._replace(done=jnp.ones((cfg.max_batch,), bool))  # free slots never act
     self._worker = threading.Thread(target=self._loop, name='navid-serve-ticks', daemon=True)
@@ -230,9 +230,9 @@ class SessionManager:
 
   # ---- jitted device functions ------------------------------------------------------
 
-  def _tick_fn(self, params, full: AgentState, rows_N, keep_N, frames_NHW3, cap_N, key):
+  def _tick_fn(self, params, full: AgentState, rows_N, keep_N, frames_NHW3, cap_N, tick):
     sub = _rows(lambda ax, x: jnp.take(x, rows_N, axis=ax), full)
-    new, prim, info = self.agent.act_fn(params, sub, frames_NHW3, key)
+    new, prim, info = self.agent.act_fn(params, sub, frames_NHW3, jax.random.fold_in(self._key, tick))
     capped = ~sub.done & (sub.steps + 1 >= cap_N)   # the agent's cap rule, the session's cap
     prim = jnp.where(capped, actions.STOP, prim)
     new = new._replace(done=new.done | capped)
@@ -251,17 +251,16 @@ class SessionManager:
     t0 = time.perf_counter()
     with self._cv, self._dev:   # no create takes the free slot meanwhile (order: _cv, then _dev)
       if self._free:
-        dummy = self.agent.tok.encode_instruction('go', self.agent.cfg.max_instruction_len)
-        self.state = self._join(self.state, self.agent.reset(self.params, [dummy]), jnp.int32(self._free[-1]))
+        row = self.agent.reset(self.params, [self._dummy_ids])
+        self.state = self._join(self.state, row, jnp.int32(self._free[-1]))
       for n in self.cfg.tick_sizes:
         self.state, out = self._run_tick(np.zeros(n, np.int32), np.zeros(n, bool),
                                          np.zeros((n, self.size, self.size, 3), np.uint8), np.ones(n, np.int32))
     return time.perf_counter() - t0
 
   def _run_tick(self, rows, keep, frames, caps):
-    key = jax.random.fold_in(self._key, self.ticks)
-    state, out = self._tick(self.params, self.state, jnp.asarray(rows), jnp.asarray(keep), jnp.asarray(frames),
-                            jnp.asarray(caps), key)
+    """Host arrays in (one transfer each, by the jitted call), the tick's outputs back in one get."""
+    state, out = self._tick(self.params, self.state, rows, keep, frames, caps, np.uint32(self.ticks))
     return state, jax.device_get(out)
 
   # ---- public API (any thread) --------------------------------------------------------
@@ -524,8 +523,7 @@ class SessionManager:
         raise RuntimeError(f'session {s.id[:8]}: the agent did not query at a step with an empty queue')
       a = actions.action_from_index(int(o['action']), acfg)
       if self.agent.acfg.decode == 'greedy':
-        ids = [int(i) for i in o['answer']]
-        ids = ids[:ids.index(self.agent.tp.eos_id)] if self.agent.tp.eos_id in ids else ids
+        ids = agent_lib.until_eos(o['answer'], self.agent.tp.eos_id)
         text = self.agent.tok.decode([i for i in ids if 0 <= i < self.agent.tok.vocab_size])
       else:
         text = actions.format_action(a, acfg)

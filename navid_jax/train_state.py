@@ -220,21 +220,25 @@ def train_step(state: TrainState, batch: model.Batch, model_cfg: NaVidConfig,
   metrics: loss, token_acc, branches (from model.loss_fn), grad_norm (trainable leaves,
   before clipping), lr (of this update), finite (bool). A non-finite loss or gradient
   leaves the state unchanged (step not advanced); the loop must raise on finite=False."""
-  frozen = _frozen_keys(tcfg, state.params)
   (loss, metrics), grads = jax.value_and_grad(model.loss_fn, has_aux=True)(
       state.params, model_cfg, batch)
   if grad_shardings is not None:
     grads = jax.lax.with_sharding_constraint(grads, grad_shardings)
+  return apply_gradients(state, loss, grads, metrics, tcfg, _frozen_keys(tcfg, state.params))
+
+
+def apply_gradients(state: TrainState, loss: jax.Array, grads: Any, metrics: dict, tcfg: TrainConfig,
+                    frozen: tuple[str, ...] = ()) -> tuple[TrainState, dict]:
+  """The AdamW update of `make_optimizer` (shared by every model trained here): the state
+  advanced one step, or unchanged if the loss or the gradient norm (over leaves not in
+  `frozen`) is non-finite; metrics + grad_norm, lr, finite."""
   grad_norm = optax.tree.norm({k: v for k, v in grads.items() if k not in frozen})
   finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-  tx = make_optimizer(tcfg, state.params)
-  updates, opt_state = tx.update(grads, state.opt_state, state.params)
-  params = optax.apply_updates(state.params, updates)
-  new = TrainState(state.step + 1, params, opt_state, state.rng)
+  updates, opt_state = make_optimizer(tcfg, state.params).update(grads, state.opt_state, state.params)
+  new = TrainState(state.step + 1, optax.apply_updates(state.params, updates), opt_state, state.rng)
   # cond, not a where per leaf: the same result, a fraction of the XLA compile time.
   new = jax.lax.cond(finite, lambda: new, lambda: state)
-  metrics = dict(metrics, grad_norm=grad_norm, lr=lr_schedule(tcfg)(state.step), finite=finite)
-  return new, metrics
+  return new, dict(metrics, grad_norm=grad_norm, lr=lr_schedule(tcfg)(state.step), finite=finite)
 
 
 def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None,
