@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import statistics
 import time
 from typing import Any
@@ -35,7 +33,7 @@ import numpy as np
 
 from experiments import pipeline, training
 from navid_jax import agent as agent_lib
-from navid_jax import train_state
+from navid_jax import data, train_state
 from navid_jax.bench_navid import bench_tokenizer, random_navid_params
 from navid_jax.config import PRESETS, NaVidConfig, override
 from sim.config import get_sim_config
@@ -127,13 +125,6 @@ def format_table(rows: list[dict]) -> str:
   return '\n'.join([line(cols), line(['-' * w for w in widths])] + [line(x) for x in cells])
 
 
-def _dump(path: str, result: dict) -> None:
-  tmp = f'{path}.tmp-{os.getpid()}'
-  with open(tmp, 'w') as f:
-    json.dump(result, f, indent=1, default=str)
-  os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> dict:
   """Prints the table, writes --out (after every row), returns the result dict."""
   args = parse_args(argv)
@@ -160,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
       row['error'] = f'{type(e).__name__}: {str(e)[:200]}'
     result['rows'].append(row)
     print('  '.join(f'{c}={_cell(row[c])}' for c in COLS if c in row), flush=True)
-    _dump(args.out, result)
+    data.write_json_atomic(args.out, result, indent=1, default=str)
   print(f'\ndevice: {device}; DAgger collection (pipeline.rollout_agent: agent + env + expert labels, frames '
         f'to the host); weights {weights}')
   print(format_table(result['rows']))

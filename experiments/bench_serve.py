@@ -21,8 +21,6 @@ a tick pads its rows to the next size) happens before timing.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import threading
 import time
 from typing import Any
@@ -32,7 +30,7 @@ import numpy as np
 
 from experiments import robot_client, serve
 from navid_jax import agent as agent_lib
-from navid_jax import serving
+from navid_jax import data, serving
 from navid_jax.bench_navid import BENCH_INSTRUCTION, bench_tokenizer, random_navid_params
 from navid_jax.config import PRESETS, override
 
@@ -181,10 +179,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     mgr.close()
   result = dict(device=device, jax=jax.__version__, args=vars(args), compile_s=compile_s,
                 tick_sizes=list(mgr.cfg.tick_sizes), frame_size=side, rows=rows)
-  tmp = f'{args.out}.tmp'
-  with open(tmp, 'w') as fh:
-    json.dump(result, fh, indent=1)
-  os.replace(tmp, args.out)   # atomic
+  data.write_json_atomic(args.out, result, indent=1)
   print(f'\ndevice: {device}; loopback HTTP, JPEG {side} px frames, preset {args.preset} ({cfg.dtype})')
   print(format_table(rows))
   print(f'wrote {args.out}')

@@ -52,15 +52,6 @@ DAGGER_PRESETS = {
 DAGGER_SCALARS = ('round', 'beta', 'samples_added', 'dataset_samples', 'sr', 'spl', 'ne', 'os')
 
 
-def _write_json_atomic(path: str, obj) -> None:
-  tmp = f'{path}.tmp-{os.getpid()}'
-  with open(tmp, 'w') as f:
-    json.dump(obj, f, indent=1)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
-
-
 def load_progress(run_dir: str) -> list[dict]:
   path = os.path.join(run_dir, 'dagger.json')
   if not os.path.exists(path):
@@ -127,7 +118,7 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
                dataset_trajectories=ds.num_trajectories, dataset_samples=ds.num_samples,
                train_steps=rjob.train.total_steps, **{k: result[k] for k in ('sr', 'spl', 'ne', 'os')})
     records.append(rec)
-    _write_json_atomic(os.path.join(job.run_dir, 'dagger.json'), {'rounds': records})
+    data.write_json_atomic(os.path.join(job.run_dir, 'dagger.json'), {'rounds': records}, indent=1)
     with tblog.EventWriter(job.run_dir, '.dagger') as tb:  # per round, at its last training step
       tb.scalars(rec['train_steps'], {f'dagger/{k}': float(rec[k]) for k in DAGGER_SCALARS})
     with open(os.path.join(job.run_dir, 'dagger.md'), 'w') as f:

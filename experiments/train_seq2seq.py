@@ -128,15 +128,6 @@ def batches(eligible: np.ndarray, batch_size: int, seed: int, position: dict | N
     yield order[o:o + batch_size], dict(pos)
 
 
-def _write_json_atomic(path: str, blob: dict) -> None:
-  tmp = f'{path}.tmp-{os.getpid()}'
-  with open(tmp, 'w', encoding='utf-8') as f:
-    json.dump(blob, f, indent=1)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
-
-
 def run(job: Job, log=print) -> dict:
   """Data, then training with evaluations; returns the last evaluation. Resumable."""
   os.makedirs(job.run_dir, exist_ok=True)
@@ -171,7 +162,7 @@ def run(job: Job, log=print) -> dict:
     if old.get('model') != meta['model']:
       raise ValueError(f'{marker!r} was written with seq2seq config {old.get("model")}, this run has '
                        f'{meta["model"]}; use a new --run-dir')
-  _write_json_atomic(marker, meta)
+  data.write_json_atomic(marker, meta, indent=1)
   log(f'seq2seq-rgb: {len(eligible)} oracle trajectories from {ds.root} (padded to {t_pad} steps), '
       f'inflection weight {coef:.2f}')
   w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)

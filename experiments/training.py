@@ -17,10 +17,8 @@ import dataclasses
 import json
 import os
 import time
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments import pipeline
@@ -199,8 +197,9 @@ def frame_pad(job: Job, ds: data.Dataset) -> int:
 
 def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
                 f_pad: int | None = None) -> tuple[model.Batch, int]:
-  """(batch of packed sequences, real tokens in it), built on the host; frames padded to
-  f_pad (default the sim's step cap; `run` uses `frame_pad`)."""
+  """(batch of packed sequences as numpy arrays, real tokens in it), built on the host (the
+  caller places it: `jax.device_put` or `sharding.shard_batch`); frames padded to f_pad
+  (default the sim's step cap; `run` uses `frame_pad`)."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, ids = [], [], []
@@ -218,10 +217,8 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   msk = np.zeros_like(iid, bool)
   for b, r in enumerate(ids):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
-  stacked = sequence.stack(metas)
-  meta = jax.tree_util.tree_map(jnp.asarray, stacked)
-  batch = model.Batch(meta, jnp.asarray(np.stack(frames)), jnp.asarray(iid), jnp.asarray(msk))
-  return batch, int(np.sum(stacked.kind != sequence.PAD))
+  meta = sequence.stack(metas)
+  return model.Batch(meta, np.stack(frames), iid, msk), int(np.sum(meta.kind != sequence.PAD))
 
 
 # ---- evaluation ------------------------------------------------------------------------
@@ -359,9 +356,8 @@ def run(job: Job, log=print) -> dict:
   def next_batch(at: int):
     idx, p = next(it)
     b, n = build_batch(job, tok, tp, ds, idx, at, f_pad)
-    if mesh is not None:
-      b = sharding.shard_batch(b, mesh)
-    return b, n, p
+    # Straight from host to its devices (no detour through device 0 and back on a mesh).
+    return (jax.device_put(b) if mesh is None else sharding.shard_batch(b, mesh)), n, p
 
   nxt = next_batch(step) if step < tcfg.total_steps else None
   while step < tcfg.total_steps:
@@ -369,8 +365,7 @@ def run(job: Job, log=print) -> dict:
     state, m = step_fn(state, batch)
     # The next batch is built on the host while the device runs this step (dispatch is async).
     nxt = next_batch(step + 1) if step + 1 < tcfg.total_steps else None
-    if not bool(m['finite']):
-      raise FloatingPointError(f'non-finite loss or gradient at step {step} (loss {float(m["loss"])})')
+    train_state.raise_if_non_finite(m, step)
     step += 1
     tokens += batch_tokens
     if step % rc.log_every == 0 or step == 1:

@@ -21,17 +21,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import os
-import tempfile
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import model, sequence, sharding, train_state
+from navid_jax import data, model, sequence, sharding, train_state
 from navid_jax.config import NaVidConfig, get_config, override
 
 GIB = 2 ** 30
@@ -180,10 +177,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for t in r['top_residuals'][:3]:
       print(f'  largest residuals at {r["devices"]} devices: {t["count"]} x {t["dtype"]}{t["shape"]} = '
             f'{t["bytes"] / GIB:.2f} GiB')
-  d = os.path.dirname(os.path.abspath(a.out))
-  with tempfile.NamedTemporaryFile('w', dir=d, suffix='.tmp', delete=False) as f:
-    json.dump(result, f, indent=1, default=str)
-  os.replace(f.name, a.out)
+  data.write_json_atomic(a.out, result, indent=1, default=str)
   print(f'wrote {a.out}')
   return result
 

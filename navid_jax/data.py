@@ -53,12 +53,14 @@ def _fsync_dir(path: str) -> None:
     os.close(fd)
 
 
-def _write_json_atomic(path: str, blob: Any) -> None:
-  folder = os.path.dirname(path)
+def write_json_atomic(path: str, blob: Any, indent: int | None = None, default=None) -> None:
+  """Write `blob` as JSON to `path` atomically: a temp file beside it, fsync, os.replace,
+  fsync of the folder. A writer killed at any point leaves the old file or the new one."""
+  folder = os.path.dirname(os.path.abspath(path))
   fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '-', suffix='.tmp', dir=folder)
   try:
     with os.fdopen(fd, 'w', encoding='utf-8') as f:
-      json.dump(blob, f, ensure_ascii=False)
+      json.dump(blob, f, ensure_ascii=False, indent=indent, default=default)
       f.flush()
       os.fsync(f.fileno())
     os.chmod(tmp, 0o644)
@@ -225,7 +227,7 @@ class Dataset:
           np.save(f, np.ascontiguousarray(v), allow_pickle=False)
           f.flush()
           os.fsync(f.fileno())
-      _write_json_atomic(os.path.join(tmp, 'meta.json'), {'id': shard_id, 'text': text})
+      write_json_atomic(os.path.join(tmp, 'meta.json'), {'id': shard_id, 'text': text})
       os.chmod(tmp, 0o755)
       final = os.path.join(shards_dir, shard_id)
       if os.path.exists(final):  # left by a writer killed before its index update: not committed
@@ -242,7 +244,7 @@ class Dataset:
            'num_samples': int(arrays['query'].sum()), 'max_len': int(arrays['frames'].shape[1]),
            'rounds': sorted(set(arrays['round'].tolist())), 'splits': splits}
     idx = dict(self._index, frame_shape=fshape, shards=self._index['shards'] + [rec])
-    _write_json_atomic(os.path.join(self.root, 'index.json'), idx)
+    write_json_atomic(os.path.join(self.root, 'index.json'), idx)
     self.refresh()
     return True
 

@@ -247,13 +247,11 @@ def _nearest(g: _Geoms, d_P3: jax.Array, is_box: np.ndarray) -> tuple[jax.Array,
 def layout_boxes(cfg: SimConfig) -> np.ndarray:
   """bool[G]: slots that are boxes in the `sim.scenes` layout (floors, walls, furniture
   box parts); the first R + W only if cfg has no valid layout (hand-made test scenes)."""
-  first = np.arange(cfg.num_geoms) < cfg.max_rooms + cfg.max_walls
   try:
     scenes_lib.check_config(cfg)
   except ValueError:
-    return first
-  types = scenes_lib.geom_types(cfg)
-  return first | (types == BOX) if types.shape == first.shape else first
+    return np.arange(cfg.num_geoms) < cfg.max_rooms + cfg.max_walls
+  return scenes_lib.geom_types(cfg) == BOX    # bool[G]; floors and walls are BOX there too
 
 
 def cast(scene: Scene, origin: jax.Array, d_P3: jax.Array, n_box: int = 0
