@@ -31,8 +31,9 @@ Bad input, explicitly:
 - primitive ids outside [0, NUM_PRIMITIVES) are rejected: the step is a no-op (no motion,
   like STOP, but `sim.env` does not end the episode on it; it counts it in num_invalid).
   `check_primitive` raises ValueError for a concrete bad id on the host.
-- a non-finite pose is never stepped: the pose comes back unchanged, and a step whose
-  result is non-finite (e.g. a solver blow-up) is undone (pose kept, qvel zero).
+- a non-finite pose does not move: the step runs (fixed shapes) and its result is dropped,
+  the pose comes back unchanged; a step whose result is non-finite (e.g. a solver blow-up)
+  is undone too (pose kept, qvel zero).
   `check_pose` raises ValueError for a concrete non-finite pose on the host.
 """
 from __future__ import annotations
