@@ -29,7 +29,7 @@ os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
 import jax
 import jax.numpy as jnp
 
-from navid_jax import llm
+from navid_jax import layers, llm
 from navid_jax.config import PRESETS, LLMConfig
 
 Row = dict[str, Any]
@@ -143,27 +143,38 @@ def _torch_rows(cfg: LLMConfig, name: str, batch: int, prefill: Iterable[int], i
 
 def bench_llm(cfg: LLMConfig, name: str, batch: int = 1, prefill: Iterable[int] = (128,),
               iters: int = 10, warmup: int = 2, dtype: str = 'float32', param_dtype: str = 'float32',
-              cache_slack: int = 128, torch_ref: bool = False) -> list[Row]:
+              cache_slack: int = 128, torch_ref: bool = False,
+              attention: Iterable[str] = ('auto',)) -> list[Row]:
   """Rows of {model, impl, phase, tokens, cache_len, batch, dtype, params, device, ms_*}
   for our LLM (and transformers' when torch_ref): prefill of each length P into a cache of
-  S = P + cache_slack slots, then one decode step at position P."""
+  S = P + cache_slack slots, then one decode step at position P; ours once per attention
+  implementation in `attention` ($NAVID_ATTENTION values, navid_jax.layers)."""
   prefill = list(prefill)
+  attention = list(attention)
+  for a in attention:
+    if a not in layers.ATTENTION_IMPLS:
+      raise ValueError(f'attention {a!r} unknown; expected some of {layers.ATTENTION_IMPLS}')
   key = jax.random.key(0)
   params = random_params(cfg, key, jnp.dtype(param_dtype))
   count = llm.param_count(params)
   dev = jax.devices()[0]
-  base = dict(model=name, impl=f'jax {jax.__version__}', batch=batch, dtype=dtype, params=count,
-              device=f'{dev.platform}:{dev.device_kind}')
   rows = []
-  for p in prefill:
+  for p, impl in [(p, a) for p in prefill for a in attention]:
     if p + cache_slack > cfg.max_len:
       raise ValueError(f'prefill {p} + cache_slack {cache_slack} exceeds {name} max_len {cfg.max_len}')
     s = p + cache_slack
+    q_like = jax.ShapeDtypeStruct((batch, p, cfg.heads, cfg.head_dim), jnp.dtype(dtype))
+    kv_like = jax.ShapeDtypeStruct((batch, s, cfg.kv_heads, cfg.head_dim), jnp.dtype(dtype))
+    with layers.attention_choice(impl):
+      used = layers.attention_impl(q_like, kv_like, kv_like, masked=True)
+    base = dict(model=name, impl=f'jax {jax.__version__} attention={used}', batch=batch, dtype=dtype,
+                params=count, device=f'{dev.platform}:{dev.device_kind}')
     prefill_fn, decode_fn = _jax_fns(cfg, s, jnp.dtype(dtype))
     ids = jax.random.randint(jax.random.fold_in(key, p), (batch, p), 0, cfg.vocab_size)
-    rows.append(dict(base, phase='prefill', tokens=p, cache_len=s,
-                     **time_fn(lambda: prefill_fn(params, ids), iters, warmup, jax.block_until_ready)))
-    _, cache = prefill_fn(params, ids)
+    with layers.attention_choice(impl):  # jit traces on the first (untimed) call
+      rows.append(dict(base, phase='prefill', tokens=p, cache_len=s,
+                       **time_fn(lambda: prefill_fn(params, ids), iters, warmup, jax.block_until_ready)))
+      _, cache = prefill_fn(params, ids)
     tok = jnp.zeros((batch, 1), jnp.int32)
     pos = jnp.full((batch, 1), p, jnp.int32)
     state = {'cache': cache}
@@ -172,8 +183,9 @@ def bench_llm(cfg: LLMConfig, name: str, batch: int = 1, prefill: Iterable[int] 
       logits, state['cache'] = decode_fn(params, tok, pos, state['cache'])
       return logits
 
-    rows.append(dict(base, phase='decode', tokens=p, cache_len=s,
-                     **time_fn(step, iters, warmup, jax.block_until_ready)))
+    with layers.attention_choice(impl):  # decode (T = 1) runs XLA's attention in any case
+      rows.append(dict(base, phase='decode', tokens=p, cache_len=s,
+                       **time_fn(step, iters, warmup, jax.block_until_ready)))
     del cache, state
   del params
   if torch_ref:
@@ -219,6 +231,9 @@ def main(argv: list[str] | None = None,
   ap.add_argument('--navid7b', choices=['auto', 'on', 'off'], default='auto',
                   help='time the navid_7b LLM with random bf16 weights (auto: on a GPU)')
   ap.add_argument('--navid7b-prefill', default='512,1536')
+  ap.add_argument('--attention', default='auto,xla' if on_gpu else 'auto',
+                  help='comma list of attention implementations for the navid_7b LLM rows '
+                       f'(NAVID_ATTENTION values {layers.ATTENTION_IMPLS}; auto = cuDNN flash where it applies)')
   ap.add_argument('--torch', choices=['auto', 'on', 'off'], default='auto',
                   help='transformers reference beside ours (auto: when torch imports)')
   ap.add_argument('--out', default='bench_model.json')
@@ -236,7 +251,8 @@ def main(argv: list[str] | None = None,
   if args.navid7b == 'on' or (args.navid7b == 'auto' and on_gpu):
     cfg = PRESETS['navid_7b'].llm
     rows += bench_llm(cfg, 'navid_7b.llm', args.batch, ints(args.navid7b_prefill), args.iters,
-                      args.warmup, 'bfloat16', 'bfloat16', args.cache_slack, torch_ref)
+                      args.warmup, 'bfloat16', 'bfloat16', args.cache_slack, torch_ref,
+                      [a for a in args.attention.split(',') if a])
   for hook in hooks:
     rows += hook(args)
   dev = jax.devices()[0]

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, llm, model, sequence
+from navid_jax import actions, layers, llm, model, sequence, vision
 from navid_jax.bench_model import time_fn
 from navid_jax.config import PRESETS, NaVidConfig
 
@@ -121,8 +121,11 @@ def _device() -> str:
 
 
 def bench_navid(cfg: NaVidConfig, name: str, batch: int = 1, iters: int = 10, warmup: int = 2,
-                param_dtype: str = 'float32', full_t: int = FULL_STEP_T) -> list[Row]:
-  """`encode_frames` and `full_step` rows of one config (columns as bench_model's rows)."""
+                param_dtype: str = 'float32', full_t: int = FULL_STEP_T,
+                attention: tuple[str, ...] = ('auto',)) -> list[Row]:
+  """`encode_frames` (once per attention implementation, see navid_jax.layers), `vision`
+  (the ViT alone, to split encode_frames) and `full_step` rows of one config (columns as
+  bench_model's rows)."""
   if batch < 1:
     raise ValueError(f'batch must be >= 1, got {batch}')
   key = jax.random.key(0)
@@ -135,9 +138,17 @@ def bench_navid(cfg: NaVidConfig, name: str, batch: int = 1, iters: int = 10, wa
   rows = []
   ids, msk = instruction_arrays(cfg, ins, batch)
   frames = random_frames(1, (batch, s, s, 3))
-  enc = jax.jit(lambda p, f, i, m: model.encode_frames(p, cfg, f, i, m))
-  rows.append(dict(base, phase='encode_frames', tokens=cfg.vision.num_patches, cache_len=0,
-                   **time_fn(lambda: enc(params, frames, ids, msk), iters, warmup, jax.block_until_ready)))
+  for impl in attention:
+    enc = jax.jit(lambda p, f, i, m: model.encode_frames(p, cfg, f, i, m))
+    vit = jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, cfg.compute_dtype, final_norm=False))
+    with layers.attention_choice(impl):  # traced on the first (untimed) call
+      q = jax.ShapeDtypeStruct((batch, cfg.vision.num_patches + 1, cfg.vision.heads,
+                                cfg.vision.width // cfg.vision.heads), cfg.compute_dtype)
+      b_impl = dict(base, impl=f'{base["impl"]} attention={layers.attention_impl(q, q, q, masked=False)}')
+      rows.append(dict(b_impl, phase='encode_frames', tokens=cfg.vision.num_patches, cache_len=0,
+                       **time_fn(lambda: enc(params, frames, ids, msk), iters, warmup, jax.block_until_ready)))
+      rows.append(dict(b_impl, phase='vision', tokens=cfg.vision.num_patches, cache_len=0,
+                       **time_fn(lambda: vit(params, frames), iters, warmup, jax.block_until_ready)))
   tp = sequence.Template.build(tok, cfg)
   meta = sequence.build_step(tp, full_t, tp.nav_prompt(ins))
   n = int(meta.ids.shape[0])
@@ -171,7 +182,8 @@ def navid_rows(args: argparse.Namespace) -> list[Row]:
   rows: list[Row] = []
   for name, cfg, pdt in jobs:
     try:
-      rows += bench_navid(cfg, name, args.batch, args.iters, args.warmup, pdt)
+      rows += bench_navid(cfg, name, args.batch, args.iters, args.warmup, pdt,
+                          attention=tuple(a for a in getattr(args, 'attention', 'auto').split(',') if a))
     except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
       rows.append(dict(model=f'{name}.navid', phase='error', error=f'{type(e).__name__}: {e}'[:2000],
                        trace=traceback.format_exc(limit=4)[-2000:]))

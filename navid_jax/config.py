@@ -180,32 +180,53 @@ def get_config(name: str = 'tiny', **overrides) -> NaVidConfig:
 
 
 def override(cfg: Any, assignments: list[str]) -> Any:
-  """Apply 'a.b=value' strings to a nested frozen dataclass; values parsed by field type."""
+  """Apply 'a.b=value' strings to a nested frozen dataclass; values parsed by field type.
+  All assignments to one dataclass are applied together, so its checks see the final values
+  (train.total_steps=2 train.warmup_steps=1 works in either order); the last of repeated
+  assignments to a field wins."""
+  tree: dict = {}
   for item in assignments:
     if '=' not in item:
       raise ValueError(f'override {item!r} must look like field.sub=value')
     path, raw = item.split('=', 1)
-    cfg = _set(cfg, path.split('.'), raw, item)
-  return cfg
+    node = tree
+    *heads, last = path.split('.')
+    for h in heads:
+      node = node.setdefault(h, {})
+      if not isinstance(node, dict):
+        raise ValueError(f'override {item!r}: {h!r} is set as a value elsewhere and used as a section here')
+    if isinstance(node.get(last), dict):
+      raise ValueError(f'override {item!r}: {last!r} is a section; set one of its fields')
+    node[last] = (raw, item)
+  return _apply(cfg, tree)
 
 
-def _set(obj: Any, path: list[str], raw: str, item: str) -> Any:
+def _apply(obj: Any, changes: dict) -> Any:
   names = {f.name: f for f in dataclasses.fields(obj)}
-  if path[0] not in names:
-    raise ValueError(f'override {item!r}: {type(obj).__name__} has no field {path[0]!r}; '
-                     f'expected one of {sorted(names)}')
-  cur = getattr(obj, path[0])
-  if len(path) > 1:
-    return dataclasses.replace(obj, **{path[0]: _set(cur, path[1:], raw, item)})
+  new = {}
+  for name, ch in changes.items():
+    if name not in names:
+      item = ch[1] if isinstance(ch, tuple) else f'{name}.*'
+      raise ValueError(f'override {item!r}: {type(obj).__name__} has no field {name!r}; '
+                       f'expected one of {sorted(names)}')
+    cur = getattr(obj, name)
+    if isinstance(ch, dict):
+      if not dataclasses.is_dataclass(cur):
+        raise ValueError(f'override {name}.*: field {name!r} of {type(obj).__name__} is not a section')
+      new[name] = _apply(cur, ch)
+    else:
+      new[name] = _parse(cur, name, *ch)
+  return dataclasses.replace(obj, **new)
+
+
+def _parse(cur: Any, name: str, raw: str, item: str) -> Any:
   if isinstance(cur, bool):
     if raw.lower() not in ('true', 'false', '1', '0'):
       raise ValueError(f'override {item!r}: expected a boolean, got {raw!r}')
-    val: Any = raw.lower() in ('true', '1')
-  elif isinstance(cur, (int, float, str)):
+    return raw.lower() in ('true', '1')
+  if isinstance(cur, (int, float, str)):
     try:
-      val = type(cur)(raw)
+      return type(cur)(raw)
     except ValueError:
       raise ValueError(f'override {item!r}: expected {type(cur).__name__}, got {raw!r}') from None
-  else:
-    raise ValueError(f'override {item!r}: field {path[0]!r} is not a scalar')
-  return dataclasses.replace(obj, **{path[0]: val})
+  raise ValueError(f'override {item!r}: field {name!r} is not a scalar')

@@ -6,9 +6,18 @@ G query groups (N = K * G), H head dim, D width, F mlp hidden.
 Every attention in the project (ViT, Q-Former, LLM) goes through `attention`.
 Parameters are fp32; activations run in the caller's compute dtype; attention
 logits and softmax run in fp32.
+
+Two implementations, the same function: `xla` (the einsum/softmax below, T x S logits
+materialised in fp32) and `cudnn` (`jax.nn.dot_product_attention`'s cuDNN flash kernel,
+a boolean mask passed as an additive bias). The environment variable NAVID_ATTENTION
+picks one at trace time: `auto` (default) takes cuDNN where it applies (GPU, bf16/fp16
+q/k/v, head dim a multiple of 8 and <= 128, even T and S when masked) and XLA elsewhere;
+`xla` or `cudnn` force one (`cudnn` where it cannot apply is an error naming why).
 """
 from __future__ import annotations
 
+import contextlib
+import os
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -17,6 +26,54 @@ import jax.numpy as jnp
 
 Dtype = Any
 NEG_INF = -1e30
+ATTENTION_ENV = 'NAVID_ATTENTION'
+ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
+
+
+def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked: bool) -> str:
+  """Why the cuDNN flash kernel cannot run this attention ('' if it can)."""
+  if jax.default_backend() != 'gpu':
+    return f'backend is {jax.default_backend()!r}, not gpu'
+  dts = {jnp.dtype(x.dtype) for x in (q_BTNH, k_BSKH, v_BSKH)}
+  if len(dts) != 1 or dts.pop() not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+    return f'q/k/v dtypes {q_BTNH.dtype}/{k_BSKH.dtype}/{v_BSKH.dtype}; cuDNN needs one of bfloat16, float16'
+  h = q_BTNH.shape[-1]
+  if h % 8 or h > 128:
+    return f'head dim {h}; cuDNN needs a multiple of 8, at most 128'
+  t, s = q_BTNH.shape[1], k_BSKH.shape[1]
+  if masked and (t % 2 or s % 2):
+    return f'masked attention with T={t}, S={s}; cuDNN needs both even'
+  return ''
+
+
+def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked: bool) -> str:
+  """'xla' or 'cudnn' for these operands under $NAVID_ATTENTION (see the module doc)."""
+  choice = os.environ.get(ATTENTION_ENV, 'auto') or 'auto'
+  if choice not in ATTENTION_IMPLS:
+    raise ValueError(f'{ATTENTION_ENV}={choice!r} unknown; expected one of {ATTENTION_IMPLS}')
+  if choice == 'xla':
+    return 'xla'
+  why = _cudnn_unfit(q_BTNH, k_BSKH, v_BSKH, masked)
+  if choice == 'cudnn' and why:
+    raise ValueError(f'{ATTENTION_ENV}=cudnn cannot run here: {why}')
+  return 'xla' if why else 'cudnn'
+
+
+@contextlib.contextmanager
+def attention_choice(impl: str | None):
+  """Set $NAVID_ATTENTION to `impl` while tracing inside the block (None: leave it)."""
+  if impl is not None and impl not in ATTENTION_IMPLS:
+    raise ValueError(f'attention implementation {impl!r} unknown; expected one of {ATTENTION_IMPLS}')
+  old = os.environ.get(ATTENTION_ENV)
+  if impl is not None:
+    os.environ[ATTENTION_ENV] = impl
+  try:
+    yield
+  finally:
+    if old is None:
+      os.environ.pop(ATTENTION_ENV, None)
+    else:
+      os.environ[ATTENTION_ENV] = old
 
 
 def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
@@ -33,6 +90,8 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
     raise ValueError(f'query heads {n} must be a multiple of kv heads {k}')
   g = n // k
   scale = h ** -0.5 if scale is None else scale
+  if attention_impl(q_BTNH, k_BSKH, v_BSKH, mask_BTS is not None) == 'cudnn':
+    return _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale)
   q_BTKGH = q_BTNH.reshape(b, t, k, g, h)
   logits_BKGTS = jnp.einsum('BTKGH,BSKH->BKGTS', q_BTKGH, k_BSKH,
                             preferred_element_type=jnp.float32) * scale
@@ -46,6 +105,22 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
     probs = jnp.where(m, probs, 0.0)  # fully masked rows -> zeros
   out_BTKGH = jnp.einsum('BKGTS,BSKH->BTKGH', probs.astype(v_BSKH.dtype), v_BSKH)
   return out_BTKGH.reshape(b, t, n, h)
+
+
+def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):
+  """cuDNN flash attention (GQA native). The boolean mask becomes cuDNN's additive bias;
+  rows with no allowed key would average every value there, so they are zeroed here."""
+  mask_B1TS = None
+  if mask_BTS is not None:
+    if mask_BTS.ndim == 2:
+      mask_BTS = mask_BTS[None]
+    mask_BTS = jnp.broadcast_to(mask_BTS, (q_BTNH.shape[0],) + mask_BTS.shape[1:])
+    mask_B1TS = mask_BTS[:, None].astype(bool)
+  out_BTNH = jax.nn.dot_product_attention(q_BTNH, k_BSKH, v_BSKH, mask=mask_B1TS, scale=scale,
+                                          implementation='cudnn')
+  if mask_BTS is not None:
+    out_BTNH = jnp.where(mask_BTS.any(-1)[:, :, None, None], out_BTNH, 0).astype(q_BTNH.dtype)
+  return out_BTNH
 
 
 def rope_tables(positions_BT: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:

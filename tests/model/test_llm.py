@@ -237,7 +237,7 @@ def test_bench_model_cli_smoke(tmp_path):
                           '--torch', 'off', '--navid7b', 'off', '--out', str(out)])
   llm_rows = [r for r in res['rows'] if r['model'] == 'tiny.llm']
   assert {(r['impl'].split()[0], r['phase']) for r in llm_rows} == {('jax', 'prefill'), ('jax', 'decode')}
-  assert {r['phase'] for r in res['rows'] if r['model'] == 'tiny.navid'} == {'encode_frames', 'full_step_t16'}
+  assert {r['phase'] for r in res['rows'] if r['model'] == 'tiny.navid'} == {'encode_frames', 'vision', 'full_step_t16'}
   rows = json.loads(out.read_text())['rows']
   assert rows[0]['params'] == llm.param_count(jax.eval_shape(
       lambda k: llm.init_params(PRESETS['tiny'].llm, k), jax.random.key(0)))

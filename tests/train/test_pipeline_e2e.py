@@ -140,3 +140,16 @@ def test_bad_config_fails_at_start_naming_the_field():
     train_entry.parse(['--set', 'model.history_grid=3'])
   with pytest.raises(ValueError, match='no field'):
     train_entry.parse(['--set', 'train.nonsense=1'])
+
+
+def test_overrides_of_one_section_are_checked_together():
+  # warmup 100 > total 2 only if total_steps were applied alone first
+  job = train_entry.parse(['--preset', 'small', '--set', 'train.total_steps=2', 'train.warmup_steps=1',
+                           'model.llm.depth=2', 'model.llm.width=64'])
+  assert (job.train.total_steps, job.train.warmup_steps, job.model.llm.depth, job.model.llm.width) == (2, 1, 2, 64)
+  with pytest.raises(ValueError, match='warmup_steps'):
+    train_entry.parse(['--preset', 'small', '--set', 'train.total_steps=2'])
+  with pytest.raises(ValueError, match="field 'train' is not a scalar"):
+    train_entry.parse(['--set', 'train=1'])
+  with pytest.raises(ValueError, match="field 'lr' of TrainConfig is not a section"):
+    train_entry.parse(['--set', 'train.lr.x=1'])

@@ -1,0 +1,67 @@
+"""The one attention function: implementation choice (NAVID_ATTENTION) and, on a GPU, the
+cuDNN flash path against the XLA path (forward and gradients, masks, GQA, odd lengths)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from navid_jax import layers
+
+
+def _qkv(key, b, t, s, n, k, h, dtype):
+  kq, kk, kv = jax.random.split(key, 3)
+  return (jax.random.normal(kq, (b, t, n, h), jnp.float32).astype(dtype),
+          jax.random.normal(kk, (b, s, k, h), jnp.float32).astype(dtype),
+          jax.random.normal(kv, (b, s, k, h), jnp.float32).astype(dtype))
+
+
+def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
+  q, k, v = _qkv(jax.random.key(0), 1, 4, 4, 2, 1, 8, jnp.bfloat16)
+  monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
+  want = 'cudnn' if jax.default_backend() == 'gpu' else 'xla'
+  assert layers.attention_impl(q, k, v, masked=False) == want
+  # fp32 never goes to cuDNN, whatever the backend
+  assert layers.attention_impl(q.astype(jnp.float32), k.astype(jnp.float32), v.astype(jnp.float32), False) == 'xla'
+  monkeypatch.setenv(layers.ATTENTION_ENV, 'flash')
+  with pytest.raises(ValueError, match=r"NAVID_ATTENTION='flash' unknown; expected one of"):
+    layers.attention(q, k, v)
+  monkeypatch.setenv(layers.ATTENTION_ENV, 'cudnn')
+  q3, k3, v3 = _qkv(jax.random.key(0), 1, 3, 5, 2, 1, 8, jnp.bfloat16)
+  with pytest.raises(ValueError, match='NAVID_ATTENTION=cudnn cannot run here: '):
+    layers.attention(q3, k3, v3, jnp.ones((3, 5), bool))
+  monkeypatch.setenv(layers.ATTENTION_ENV, 'xla')
+  assert layers.attention_impl(q, k, v, masked=False) == 'xla'
+
+
+def _case(t, s, n, k, h, masked):
+  q, kk, v = _qkv(jax.random.key(t * 7 + s), 2, t, s, n, k, h, jnp.bfloat16)
+  mask = None
+  if masked:
+    rng = np.random.default_rng(t)
+    m = np.tril(np.ones((t, s), bool), k=s - t)[None].repeat(2, 0)
+    m &= rng.random((2, t, s)) > 0.2
+    m[1, 3] = False  # a row with no allowed key: zeros, not NaN
+    mask = jnp.asarray(m)
+  return q, kk, v, mask
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize('t,s,n,k,h,masked', [(64, 64, 8, 2, 64, True), (10, 96, 4, 4, 128, True),
+                                              (257, 257, 16, 16, 88, False), (32, 32, 8, 8, 64, False)])
+def test_cudnn_matches_xla_forward_and_grads(monkeypatch, t, s, n, k, h, masked):
+  q, kk, v, mask = _case(t, s, n, k, h, masked)
+
+  def run(impl):
+    monkeypatch.setenv(layers.ATTENTION_ENV, impl)
+    f = jax.jit(lambda q, kk, v: layers.attention(q, kk, v, mask))
+    loss = jax.jit(jax.grad(lambda q, kk, v: jnp.sum(jnp.sin(layers.attention(q, kk, v, mask).astype(jnp.float32))),
+                            argnums=(0, 1, 2)))
+    return f(q, kk, v).astype(jnp.float32), [g.astype(jnp.float32) for g in loss(q, kk, v)]
+
+  (o_x, g_x), (o_c, g_c) = run('xla'), run('cudnn')
+  scale = float(jnp.max(jnp.abs(o_x)))
+  assert float(jnp.max(jnp.abs(o_c - o_x))) <= 2e-2 * scale
+  if masked:
+    assert float(jnp.max(jnp.abs(o_c[1, 3]))) == 0.0
+  for gx, gc in zip(g_x, g_c):
+    assert float(jnp.max(jnp.abs(gc - gx))) <= 3e-2 * float(jnp.max(jnp.abs(gx)))
