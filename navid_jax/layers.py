@@ -11,7 +11,8 @@ Two implementations, the same function: `xla` (the einsum/softmax below, T x S l
 materialised in fp32) and `cudnn` (`jax.nn.dot_product_attention`'s cuDNN flash kernel,
 a boolean mask passed as an additive bias). The environment variable NAVID_ATTENTION
 picks one at trace time: `auto` (default) takes cuDNN where it applies (GPU, bf16/fp16
-q/k/v, head dim a multiple of 8 and <= 128, even T and S when masked) and XLA elsewhere;
+q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward refuses odd
+lengths) and XLA elsewhere;
 `xla` or `cudnn` force one (`cudnn` where it cannot apply is an error naming why).
 """
 from __future__ import annotations
@@ -41,8 +42,8 @@ def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked
   if h % 8 or h > 128:
     return f'head dim {h}; cuDNN needs a multiple of 8, at most 128'
   t, s = q_BTNH.shape[1], k_BSKH.shape[1]
-  if masked and (t % 2 or s % 2):
-    return f'masked attention with T={t}, S={s}; cuDNN needs both even'
+  if t % 2 or s % 2:
+    return f'T={t}, S={s}; cuDNN (its backward) needs both even'
   return ''
 
 
@@ -108,14 +109,17 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
 
 
 def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):
-  """cuDNN flash attention (GQA native). The boolean mask becomes cuDNN's additive bias;
-  rows with no allowed key would average every value there, so they are zeroed here."""
+  """cuDNN flash attention (GQA native). The boolean mask becomes cuDNN's additive bias.
+  A row with no allowed key is given key 0 (an all -inf row makes NaN gradients in cuDNN's
+  backward) and its output is zeroed here, so no gradient flows through it."""
   mask_B1TS = None
   if mask_BTS is not None:
     if mask_BTS.ndim == 2:
       mask_BTS = mask_BTS[None]
-    mask_BTS = jnp.broadcast_to(mask_BTS, (q_BTNH.shape[0],) + mask_BTS.shape[1:])
-    mask_B1TS = mask_BTS[:, None].astype(bool)
+    mask_BTS = jnp.broadcast_to(mask_BTS.astype(bool), (q_BTNH.shape[0],) + mask_BTS.shape[1:])
+    empty_BT1 = ~mask_BTS.any(-1, keepdims=True)
+    first_S = jnp.arange(mask_BTS.shape[-1]) == 0
+    mask_B1TS = (mask_BTS | (empty_BT1 & first_S))[:, None]
   out_BTNH = jax.nn.dot_product_attention(q_BTNH, k_BSKH, v_BSKH, mask=mask_B1TS, scale=scale,
                                           implementation='cudnn')
   if mask_BTS is not None:

@@ -29,6 +29,8 @@ def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   q3, k3, v3 = _qkv(jax.random.key(0), 1, 3, 5, 2, 1, 8, jnp.bfloat16)
   with pytest.raises(ValueError, match='NAVID_ATTENTION=cudnn cannot run here: '):
     layers.attention(q3, k3, v3, jnp.ones((3, 5), bool))
+  monkeypatch.delenv(layers.ATTENTION_ENV)
+  assert layers.attention_impl(q3, k3, v3, masked=False) == 'xla'  # odd T (ViT-g's 257 tokens)
   monkeypatch.setenv(layers.ATTENTION_ENV, 'xla')
   assert layers.attention_impl(q, k, v, masked=False) == 'xla'
 
@@ -47,7 +49,7 @@ def _case(t, s, n, k, h, masked):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize('t,s,n,k,h,masked', [(64, 64, 8, 2, 64, True), (10, 96, 4, 4, 128, True),
-                                              (257, 257, 16, 16, 88, False), (32, 32, 8, 8, 64, False)])
+                                              (32, 32, 8, 8, 64, False), (256, 256, 16, 16, 88, False)])
 def test_cudnn_matches_xla_forward_and_grads(monkeypatch, t, s, n, k, h, masked):
   q, kk, v, mask = _case(t, s, n, k, h, masked)
 
