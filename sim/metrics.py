@@ -5,7 +5,11 @@ Wp waypoint slots, B episodes (vmap).
 
 Definitions (VLN-CE, ../shared/NAVID_PAPER.md), with r the success radius:
   TL    sum of step lengths |p_{t+1} - p_t| over the valid positions.
-  NE    geodesic distance from the final position to the goal.
+  NE    geodesic distance from the final position to the goal; where the grid gives no
+        finite geodesic there (the base wedged in a pocket the inflated grid closes, more
+        than geodesic.SNAP_M from free cells) the straight-line distance to the goal
+        instead, a lower bound (`goal_xy`; without it such an NE stays +inf). SR and OS
+        still need a finite geodesic within r.
   SR    STOP was called and NE <= r.
   OS    the geodesic distance to the goal was <= r at some valid position.
   SPL   SR * d0 / max(d0, TL), d0 the start -> goal geodesic.
@@ -85,13 +89,14 @@ def dtw(p_T2, n_p, r_L2, n_r) -> jax.Array:
 
 def episode_metrics(xy_T2: jax.Array, geo_T: jax.Array, length: jax.Array, stopped: jax.Array,
                     d0: jax.Array, ref_L2: jax.Array, ref_len: jax.Array,
-                    success_radius: float = 1.0, dtw_threshold: float = DTW_THRESHOLD) -> dict:
+                    success_radius: float = 1.0, dtw_threshold: float = DTW_THRESHOLD,
+                    goal_xy: jax.Array | None = None) -> dict:
   """Metrics of one episode -> dict of f32[] keyed by NAMES, plus 'valid' bool.
 
   xy_T2 f32[T,2] positions (start first); geo_T f32[T] geodesic to goal at each;
   length i32 valid positions (>= 1); stopped bool STOP was called (at position
-  length-1); d0 f32 start -> goal geodesic; ref_L2 f32[L,2], ref_len i32 reference.
-  jit/vmap-able.
+  length-1); d0 f32 start -> goal geodesic; ref_L2 f32[L,2], ref_len i32 reference;
+  goal_xy f32[2] (optional): NE's straight-line fallback where geo is +inf. jit/vmap-able.
   """
   T = xy_T2.shape[0]
   n = jnp.clip(length, 1, T)
@@ -101,7 +106,9 @@ def episode_metrics(xy_T2: jax.Array, geo_T: jax.Array, length: jax.Array, stopp
   step = jnp.linalg.norm(xy[1:] - xy[:-1], axis=-1)
   tl = jnp.sum(jnp.where(live[1:], step, 0.0))
   ne = geo_T[n - 1]
-  success = stopped & (ne <= success_radius)
+  success = stopped & (ne <= success_radius)   # success needs the geodesic, never the fallback
+  if goal_xy is not None:
+    ne = jnp.where(jnp.isfinite(ne), ne, jnp.linalg.norm(xy[n - 1] - jnp.asarray(goal_xy, xy.dtype)))
   oracle = jnp.any(live & (geo_T <= success_radius))
   spl = jnp.where(success, d0 / jnp.maximum(jnp.maximum(d0, tl), 1e-9), 0.0)
   cost = dtw(xy, n, ref_L2, ref_len)
@@ -126,7 +133,8 @@ def trajectory_metrics(field_YX, xy_T2, length, stopped, start_xy, waypoints_W2,
   cap = xy_T2.shape[0] if ref_capacity is None else ref_capacity
   ref, ref_len = reference_path(start_xy, waypoints_W2, n_waypoints, cfg.forward_m, cap)
   geo = geodesic_along(field_YX, jnp.where(jnp.isfinite(xy_T2), xy_T2, -1.0), cfg)
-  return episode_metrics(xy_T2, geo, length, stopped, d0, ref, ref_len, r)
+  goal = waypoints_W2[jnp.clip(n_waypoints - 1, 0, waypoints_W2.shape[0] - 1)]
+  return episode_metrics(xy_T2, geo, length, stopped, d0, ref, ref_len, r, goal_xy=goal)
 
 
 def aggregate(per_episode: dict) -> dict:

@@ -141,3 +141,18 @@ def test_batch_metrics_and_report():
   np.testing.assert_allclose(np.asarray(out[3.0]['success']), [1.0, 1.0])
   text = metrics.format_report(out)
   assert 'r=1.0 m' in text and 'SR 50.0' in text and 'SR 100.0' in text
+
+
+def test_ne_without_a_finite_geodesic_falls_back_to_the_straight_line():
+  """The base ends where the grid has no finite geodesic (wedged in a closed pocket): with
+  the goal given, NE is the straight-line distance (a lower bound), not +inf; OS/SR use the
+  geodesics as before (not reached, not successful)."""
+  xy = pad([[0, 0], [1, 0], [2, 0]], T)
+  geo = pad([4.0, 3.0, np.inf], T)
+  ref = pad([[0, 0], [4, 0]], T)
+  m = EM(xy, geo, 3, True, 4.0, ref, 2, success_radius=1.0, goal_xy=jnp.asarray([5.0, 4.0]))
+  assert float(m['ne']) == pytest.approx(5.0)           # |(2,0) - (5,4)|
+  assert float(m['success']) == 0.0 and float(m['oracle_success']) == 0.0
+  assert math.isinf(float(EM(xy, geo, 3, True, 4.0, ref, 2, success_radius=1.0)['ne']))
+  near = EM(xy, geo, 3, True, 4.0, ref, 2, success_radius=1.0, goal_xy=jnp.asarray([2.5, 0.0]))
+  assert float(near['ne']) == pytest.approx(0.5) and float(near['success']) == 0.0  # behind a wall
