@@ -144,7 +144,7 @@ def _torch_rows(cfg: LLMConfig, name: str, batch: int, prefill: Iterable[int], i
 def bench_llm(cfg: LLMConfig, name: str, batch: int = 1, prefill: Iterable[int] = (128,),
               iters: int = 10, warmup: int = 2, dtype: str = 'float32', param_dtype: str = 'float32',
               cache_slack: int = 128, torch_ref: bool = False,
-              attention: Iterable[str] = ('auto',)) -> list[Row]:
+              attention: Iterable[str] = ('xla',)) -> list[Row]:
   """Rows of {model, impl, phase, tokens, cache_len, batch, dtype, params, device, ms_*}
   for our LLM (and transformers' when torch_ref): prefill of each length P into a cache of
   S = P + cache_slack slots, then one decode step at position P; ours once per attention
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None,
   ap.add_argument('--navid7b', choices=['auto', 'on', 'off'], default='auto',
                   help='time the navid_7b LLM with random bf16 weights (auto: on a GPU)')
   ap.add_argument('--navid7b-prefill', default='512,1536')
-  ap.add_argument('--attention', default='auto,xla' if on_gpu else 'auto',
+  ap.add_argument('--attention', default='auto,xla' if on_gpu else 'xla',
                   help='comma list of attention implementations for the navid_7b LLM rows '
                        f'(NAVID_ATTENTION values {layers.ATTENTION_IMPLS}; auto = cuDNN flash where it applies)')
   ap.add_argument('--torch', choices=['auto', 'on', 'off'], default='auto',

@@ -122,7 +122,7 @@ def _device() -> str:
 
 def bench_navid(cfg: NaVidConfig, name: str, batch: int = 1, iters: int = 10, warmup: int = 2,
                 param_dtype: str = 'float32', full_t: int = FULL_STEP_T,
-                attention: tuple[str, ...] = ('auto',)) -> list[Row]:
+                attention: tuple[str, ...] = ('xla',)) -> list[Row]:
   """`encode_frames` (once per attention implementation, see navid_jax.layers), `vision`
   (the ViT alone, to split encode_frames) and `full_step` rows of one config (columns as
   bench_model's rows)."""
@@ -183,7 +183,7 @@ def navid_rows(args: argparse.Namespace) -> list[Row]:
   for name, cfg, pdt in jobs:
     try:
       rows += bench_navid(cfg, name, args.batch, args.iters, args.warmup, pdt,
-                          attention=tuple(a for a in getattr(args, 'attention', 'auto').split(',') if a))
+                          attention=tuple(a for a in getattr(args, 'attention', 'xla').split(',') if a))
     except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
       rows.append(dict(model=f'{name}.navid', phase='error', error=f'{type(e).__name__}: {e}'[:2000],
                        trace=traceback.format_exc(limit=4)[-2000:]))

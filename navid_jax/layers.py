@@ -10,10 +10,12 @@ logits and softmax run in fp32.
 Two implementations, the same function: `xla` (the einsum/softmax below, T x S logits
 materialised in fp32) and `cudnn` (`jax.nn.dot_product_attention`'s cuDNN flash kernel,
 a boolean mask passed as an additive bias). The environment variable NAVID_ATTENTION
-picks one at trace time: `auto` (default) takes cuDNN where it applies (GPU, bf16/fp16
-q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward refuses odd
-lengths) and XLA elsewhere;
-`xla` or `cudnn` force one (`cudnn` where it cannot apply is an error naming why).
+picks one at trace time: `xla` (default); `auto` takes cuDNN where it applies (GPU,
+bf16/fp16 q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward
+refuses odd lengths) and XLA elsewhere; `cudnn` forces it (an error naming why where it
+cannot apply). XLA stays the default until the cuDNN path has passed its GPU test
+(tests/model/test_attention.py) in its present form: its first GPU run found NaN gradients
+for rows with no allowed key and odd lengths refused in the backward, both handled now.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked
 
 def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked: bool) -> str:
   """'xla' or 'cudnn' for these operands under $NAVID_ATTENTION (see the module doc)."""
-  choice = os.environ.get(ATTENTION_ENV, 'auto') or 'auto'
+  choice = os.environ.get(ATTENTION_ENV, 'xla') or 'xla'
   if choice not in ATTENTION_IMPLS:
     raise ValueError(f'{ATTENTION_ENV}={choice!r} unknown; expected one of {ATTENTION_IMPLS}')
   if choice == 'xla':
