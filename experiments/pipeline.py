@@ -218,9 +218,9 @@ def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig)
 
 
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(ag, scfg: SimConfig):
+def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
   """The jitted rollout of `rollout_agent`; beta is a traced argument (one compile for
-  every DAgger round)."""
+  every DAgger round). Without keep_frames the frames stay on the device (not returned)."""
   mx, step, observe, expert_setup, expert = _world_fns(scfg)
   cfg = ag.cfg
 
@@ -248,17 +248,19 @@ def _rollout_fn(ag, scfg: SimConfig):
         body, (state, ast, jnp.zeros((b,), jnp.int32)), keys)
     metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
     sw = lambda x: jnp.swapaxes(x, 0, 1)
-    return dict(frames=sw(frames), primitives=sw(prims), valid=sw(live), queried=sw(queried),
-                labels=sw(labels), model_actions=sw(model_act), metrics=metrics)
+    out = dict(primitives=sw(prims), valid=sw(live), queried=sw(queried),
+               labels=sw(labels), model_actions=sw(model_act), metrics=metrics)
+    return dict(out, frames=sw(frames)) if keep_frames else out
   return jax.jit(run)
 
 
 def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: float = 0.0,
-                  mesh=None) -> dict:
+                  mesh=None, keep_frames: bool = True) -> dict:
   """Run the agent (expert mixing with prob. beta) in the worlds for scfg.max_steps steps.
-  Returns numpy: frames, primitives, valid, queried, labels (expert action index at every
-  step), model_actions, metrics (per world), metrics_mean (reduced on device). `mesh`:
-  worlds and agent states split over its devices, params placed by the sharding rules."""
+  Returns numpy: frames (unless not keep_frames), primitives, valid, queried, labels
+  (expert action index at every step), model_actions, metrics (per world), metrics_mean
+  (reduced on device). `mesh`: worlds and agent states split over its devices, params
+  placed by the sharding rules."""
   tok = ag.tok
   scenes, eps, b = _worlds_on(mesh, w)
   texts = list(w.texts) + [w.texts[-1]] * (len(eps.start) - b)
@@ -270,10 +272,25 @@ def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: 
     rows = lambda t, spec: jax.tree.map(lambda _: sharding.NamedSharding(mesh, spec), t)
     ast = jax.device_put(ast, rows(ast, sharding.BATCH)._replace(
         cache=rows(ast.cache, sharding.P(None, sharding.AXES))))
-  out = _rollout_fn(ag, scfg)(params, scenes, eps, ast, key, jnp.float32(beta))
+  out = _rollout_fn(ag, scfg, bool(keep_frames))(params, scenes, eps, ast, key, jnp.float32(beta))
   out['metrics_mean'] = _masked_mean(out['metrics'], b)
   out = sharding.to_host(out)
   return {k: v if k == 'metrics_mean' else jax.tree.map(lambda x: x[:b], v) for k, v in out.items()}
+
+
+def expert_agreement(roll: dict) -> dict:
+  """Of a `rollout_agent` output: at every live query step, did the agent choose the
+  expert's label? With beta = 1 (the expert drives) this is the policy's accuracy along
+  the expert's own path, free of closed-loop drift: it shows whether the model follows the
+  frames before SR moves. `agree_prior` is the share of the most frequent label (what an
+  agent that always gives one answer can reach)."""
+  q = np.asarray(roll['queried'], bool)
+  lab, mod = np.asarray(roll['labels'])[q], np.asarray(roll['model_actions'])[q]
+  n = int(q.sum())
+  if n == 0:
+    return dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0)
+  prior = np.bincount(lab[lab >= 0]).max() / n if np.any(lab >= 0) else 0.0
+  return dict(agree=float(np.mean(lab == mod)), agree_prior=float(prior), agree_queries=n)
 
 
 def dagger_branches(tok, tp, cfg: NaVidConfig, instruction: str, roll: dict, b: int):

@@ -45,6 +45,8 @@ class RunConfig:
   log_every: int = 10
   seed: int = 0
   mesh: str = ''                 # '' = one device; 'data=4,fsdp=2': sharded (navid_jax.sharding)
+  eval_agreement: bool = True    # evaluations also roll out with the expert driving (beta 1)
+                                 # and report the agent's agreement with its labels
 
   def __post_init__(self):
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
@@ -237,9 +239,11 @@ def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
   return _AGENTS[key]
 
 
-def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> dict:
+def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mesh=None) -> dict:
   """SR/SPL/NE/OS/TL/nDTW at the sim's success radius, with the evaluator's rollout
-  (`experiments.evaluation`: metrics only, no frames copied to the host)."""
+  (`experiments.evaluation`: metrics only, no frames copied to the host); with
+  run.eval_agreement also `agree` / `agree_prior` (`pipeline.expert_agreement` of a
+  rollout on the same worlds with the expert driving)."""
   from experiments import evaluation  # it imports this module
   ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   policy = evaluation.Policy('navid', 'agent', ag, params)
@@ -247,9 +251,14 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None) -> 
   out, _, _ = evaluation.rollout(policy, w, job.sim, key, keys)
   per = out['metrics'][evaluation.rkey(job.sim.success_radius)]
   m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in per.items()}
-  return dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
-              ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(out['steps'])),
-              **action_shares(out['actions'][out['queried']], job.model.actions))
+  res = dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
+             ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(out['steps'])),
+             **action_shares(out['actions'][out['queried']], job.model.actions))
+  if job.run.eval_agreement:
+    roll = pipeline.rollout_agent(ag, params, w, job.sim, jax.random.fold_in(key, 1), beta=1.0,
+                                  mesh=mesh, keep_frames=False)
+    res.update(pipeline.expert_agreement(roll))
+  return res
 
 
 def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
@@ -266,7 +275,8 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 # ---- curves ------------------------------------------------------------------------------
 
 TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
-TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn')
+TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn', 'agree',
+           'agree_prior')
 
 
 def tb_scalars(rec: dict) -> dict[str, float]:
@@ -378,7 +388,7 @@ def run(job: Job, log=print) -> dict:
           f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))
       jlog(rec)
     if step % tcfg.eval_every == 0 or step == tcfg.total_steps:
-      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
+      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh)
       log(f'eval step {step} on {rc.eval_split}: ' + ' '.join(f'{k} {v:.3f}' for k, v in result.items()))
       jlog(dict(step=step, eval=result))
       train_state.save(ckpt, state, {'data_position': pos}, metrics=result)
@@ -388,5 +398,5 @@ def run(job: Job, log=print) -> dict:
   tb.close()
   plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   if not result:  # nothing left to train (already finished): evaluate what is there
-    result = evaluate(job, tok, state.params, w_eval, jax.random.key(step))
+    result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh)
   return result

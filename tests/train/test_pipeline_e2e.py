@@ -54,6 +54,10 @@ def test_collection_training_and_evaluation(runs):
   np.testing.assert_allclose([v for _, v in sc['train/loss']], [_losses(b)[k] for k in (1, 2, 3, 4)], rtol=1e-6)
   assert {'train/answer_acc', 'train/lr', 'train/tok_per_s', 'eval/sr', 'eval/spl', 'eval/ne', 'eval/os'} <= set(sc)
   assert sc['eval/sr'] == [(4, pytest.approx(res_b['sr']))]
+  # agreement along the expert's path (a second rollout, the expert driving)
+  for r in (res_a, res_b):
+    assert r['agree_queries'] > 0 and 0 <= r['agree'] <= 1 and 0 < r['agree_prior'] <= 1
+  assert sc['eval/agree'] == [(4, pytest.approx(res_b['agree']))]
   assert len([f for f in os.listdir(a) if f.startswith('events.out.tfevents.')]) == 2
 
 
@@ -129,6 +133,17 @@ def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
   with pytest.raises(FloatingPointError, match='step 0'):
     training.run(job, log=lambda s: None)
   assert train_state.all_steps(tmp_path) == []
+
+
+def test_expert_agreement_counts_live_queries_only():
+  roll = dict(queried=np.array([[True, False, True, True], [True, False, False, False]]),
+              labels=np.array([[3, 3, 5, 3], [3, 0, 0, 0]]),
+              model_actions=np.array([[3, 1, 3, 3], [7, 0, 0, 0]]))
+  got = pipeline.expert_agreement(roll)
+  # queries: (3,3) (5,3) (3,3) (3,7): 2 of 4 agree; label 3 is 3 of 4
+  assert got == dict(agree=0.5, agree_prior=0.75, agree_queries=4)
+  none = pipeline.expert_agreement(dict(roll, queried=np.zeros((2, 4), bool)))
+  assert none['agree_queries'] == 0 and np.isnan(none['agree'])
 
 
 def test_bad_config_fails_at_start_naming_the_field():
