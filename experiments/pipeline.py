@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, model, sequence, sharding
+from navid_jax import actions, sequence, sharding
 from navid_jax.config import NaVidConfig
 from sim import env as env_lib
 from sim import episodes as ep_lib
