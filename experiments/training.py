@@ -41,6 +41,8 @@ class RunConfig:
   max_branches: int = 4          # query branches per pack
   reasoning_ratio: float = 0.1   # share of packs that are instruction reasoning
   qa_ratio: float = 0.1          # share of packs that are scene QA
+  cotrain_start: int = 0         # training step from which reasoning/QA packs are mixed in
+                                 # (0: from the start, as the paper; experiments/RESULTS.md)
   vocab_size: int = 0            # tokenizer size; 0 = the LLM's vocab_size
   log_every: int = 10
   seed: int = 0
@@ -52,6 +54,8 @@ class RunConfig:
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
       if getattr(self, name) < 1:
         raise ValueError(f'RunConfig.{name}={getattr(self, name)} must be >= 1')
+    if self.cotrain_start < 0:
+      raise ValueError(f'RunConfig.cotrain_start={self.cotrain_start} must be >= 0')
     if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
       raise ValueError(f'reasoning_ratio + qa_ratio must lie in [0, 1], got '
                        f'{self.reasoning_ratio} + {self.qa_ratio}')
@@ -169,13 +173,17 @@ def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
 
 # ---- stage 3: batches ------------------------------------------------------------------
 
-def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator) -> tuple[list[int], list]:
+def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
+                  step: int | None = None) -> tuple[list[int], list]:
   """Branches of one pack of a stored trajectory: a random window of up to max_branches
-  action branches, or (by ratio) an instruction-reasoning or a scene-QA pack."""
+  action branches, or (by ratio) an instruction-reasoning or a scene-QA pack; before
+  training step run.cotrain_start, action branches only (`step` None: no such gate)."""
   cfg, rc = job.model, job.run
   ins = tok.encode_instruction(traj['instruction'], cfg.max_instruction_len)
   last = int(traj['length']) - 1
   u = rng.random()
+  if step is not None and step < rc.cotrain_start:
+    u = 1.0  # past both ratios: an action pack
   if u < rc.reasoning_ratio:
     return ins, [(last, tp.text_prompt(tok, sequence.REASON_PROMPT), tok.encode(traj['instruction'], add_eos=True))]
   if u < rc.reasoning_ratio + rc.qa_ratio and traj.get('qa'):
@@ -208,7 +216,7 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
     traj = ds.trajectory(int(i))
-    ins, br = traj_branches(job, tok, tp, traj, rng)
+    ins, br = traj_branches(job, tok, tp, traj, rng, step)
     packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
     metas.append(packs[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)

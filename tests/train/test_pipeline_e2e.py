@@ -135,6 +135,28 @@ def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
   assert train_state.all_steps(tmp_path) == []
 
 
+def test_cotrain_start_holds_back_reasoning_packs(runs):
+  from navid_jax import actions, sequence
+  from navid_jax.tokenizer import Tokenizer
+  a = runs[0]
+  job = training.make_job('tiny', str(a), **dict(OVR, run=dict(OVR['run'], reasoning_ratio=1.0, cotrain_start=10)))
+  tok = Tokenizer.load(os.path.join(a, 'tokenizer.json'))
+  tp, ds = sequence.Template.build(tok, job.model), data.Dataset(os.path.join(a, 'data'))
+
+  def answers(step):
+    b, _ = training.build_batch(job, tok, tp, ds, [0, 1], step)
+    tgt, br = np.asarray(b.meta.target), np.asarray(b.meta.branch)
+    return [[tok.decode([int(x) for x in tgt[r][(tgt[r] >= 0) & (br[r] == k)]]) for k in np.unique(br[r][tgt[r] >= 0])]
+            for r in range(tgt.shape[0])]
+
+  early, late = answers(5), answers(10)
+  assert all(actions.parse_index(x, job.model.actions) >= 0 for row in early for x in row)
+  traj = [ds.trajectory(i)['instruction'] for i in (0, 1)]
+  assert [row for row in late] == [[t] for t in traj]  # every pack instruction reasoning from step 10
+  with pytest.raises(ValueError, match='cotrain_start'):
+    training.RunConfig(cotrain_start=-1)
+
+
 def test_expert_agreement_counts_live_queries_only():
   roll = dict(queried=np.array([[True, False, True, True], [True, False, False, False]]),
               labels=np.array([[3, 3, 5, 3], [3, 0, 0, 0]]),
