@@ -289,7 +289,7 @@ def expert_agreement(roll: dict) -> dict:
   n = int(q.sum())
   if n == 0:
     return dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0)
-  prior = np.bincount(lab[lab >= 0]).max() / n if np.any(lab >= 0) else 0.0
+  prior = np.unique(lab, return_counts=True)[1].max() / n
   return dict(agree=float(np.mean(lab == mod)), agree_prior=float(prior), agree_queries=n)
 
 

@@ -181,12 +181,12 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   cfg, rc = job.model, job.run
   ins = tok.encode_instruction(traj['instruction'], cfg.max_instruction_len)
   last = int(traj['length']) - 1
+  held_back = step is not None and step < rc.cotrain_start
+  reason, qa = (0.0, 0.0) if held_back else (rc.reasoning_ratio, rc.qa_ratio)
   u = rng.random()
-  if step is not None and step < rc.cotrain_start:
-    u = 1.0  # past both ratios: an action pack
-  if u < rc.reasoning_ratio:
+  if u < reason:
     return ins, [(last, tp.text_prompt(tok, sequence.REASON_PROMPT), tok.encode(traj['instruction'], add_eos=True))]
-  if u < rc.reasoning_ratio + rc.qa_ratio and traj.get('qa'):
+  if u < reason + qa and traj.get('qa'):
     q, a = traj['qa'][rng.integers(len(traj['qa']))]
     return ins, [(last, tp.text_prompt(tok, sequence.QA_PROMPT.format(instruction=q)), tok.encode(a, add_eos=True))]
   prompt = tp.nav_prompt(ins)

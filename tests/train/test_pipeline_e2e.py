@@ -152,7 +152,7 @@ def test_cotrain_start_holds_back_reasoning_packs(runs):
   early, late = answers(5), answers(10)
   assert all(actions.parse_index(x, job.model.actions) >= 0 for row in early for x in row)
   traj = [ds.trajectory(i)['instruction'] for i in (0, 1)]
-  assert [row for row in late] == [[t] for t in traj]  # every pack instruction reasoning from step 10
+  assert late == [[t] for t in traj]  # every pack instruction reasoning from step 10
   with pytest.raises(ValueError, match='cotrain_start'):
     training.RunConfig(cotrain_start=-1)
 
