@@ -166,7 +166,7 @@ def bench_llm(cfg: LLMConfig, name: str, batch: int = 1, prefill: Iterable[int] 
     q_like = jax.ShapeDtypeStruct((batch, p, cfg.heads, cfg.head_dim), jnp.dtype(dtype))
     kv_like = jax.ShapeDtypeStruct((batch, s, cfg.kv_heads, cfg.head_dim), jnp.dtype(dtype))
     with layers.attention_choice(impl):
-      used = layers.attention_impl(q_like, kv_like, kv_like, masked=True)
+      used = layers.attention_impl(q_like, kv_like, kv_like)
     base = dict(model=name, impl=f'jax {jax.__version__} attention={used}', batch=batch, dtype=dtype,
                 params=count, device=f'{dev.platform}:{dev.device_kind}')
     prefill_fn, decode_fn = _jax_fns(cfg, s, jnp.dtype(dtype))

@@ -144,7 +144,7 @@ def bench_navid(cfg: NaVidConfig, name: str, batch: int = 1, iters: int = 10, wa
     with layers.attention_choice(impl):  # traced on the first (untimed) call
       q = jax.ShapeDtypeStruct((batch, cfg.vision.num_patches + 1, cfg.vision.heads,
                                 cfg.vision.width // cfg.vision.heads), cfg.compute_dtype)
-      b_impl = dict(base, impl=f'{base["impl"]} attention={layers.attention_impl(q, q, q, masked=False)}')
+      b_impl = dict(base, impl=f'{base["impl"]} attention={layers.attention_impl(q, q, q)}')
       rows.append(dict(b_impl, phase='encode_frames', tokens=cfg.vision.num_patches, cache_len=0,
                        **time_fn(lambda: enc(params, frames, ids, msk), iters, warmup, jax.block_until_ready)))
       rows.append(dict(b_impl, phase='vision', tokens=cfg.vision.num_patches, cache_len=0,

@@ -33,7 +33,7 @@ ATTENTION_ENV = 'NAVID_ATTENTION'
 ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
 
 
-def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked: bool) -> str:
+def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str:
   """Why the cuDNN flash kernel cannot run this attention ('' if it can)."""
   if jax.default_backend() != 'gpu':
     return f'backend is {jax.default_backend()!r}, not gpu'
@@ -49,14 +49,14 @@ def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked
   return ''
 
 
-def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, masked: bool) -> str:
+def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str:
   """'xla' or 'cudnn' for these operands under $NAVID_ATTENTION (see the module doc)."""
   choice = os.environ.get(ATTENTION_ENV, 'xla') or 'xla'
   if choice not in ATTENTION_IMPLS:
     raise ValueError(f'{ATTENTION_ENV}={choice!r} unknown; expected one of {ATTENTION_IMPLS}')
   if choice == 'xla':
     return 'xla'
-  why = _cudnn_unfit(q_BTNH, k_BSKH, v_BSKH, masked)
+  why = _cudnn_unfit(q_BTNH, k_BSKH, v_BSKH)
   if choice == 'cudnn' and why:
     raise ValueError(f'{ATTENTION_ENV}=cudnn cannot run here: {why}')
   return 'xla' if why else 'cudnn'
@@ -93,7 +93,7 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
     raise ValueError(f'query heads {n} must be a multiple of kv heads {k}')
   g = n // k
   scale = h ** -0.5 if scale is None else scale
-  if attention_impl(q_BTNH, k_BSKH, v_BSKH, mask_BTS is not None) == 'cudnn':
+  if attention_impl(q_BTNH, k_BSKH, v_BSKH) == 'cudnn':
     return _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale)
   q_BTKGH = q_BTNH.reshape(b, t, k, g, h)
   logits_BKGTS = jnp.einsum('BTKGH,BSKH->BKGTS', q_BTKGH, k_BSKH,
@@ -119,13 +119,13 @@ def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):
     if mask_BTS.ndim == 2:
       mask_BTS = mask_BTS[None]
     mask_BTS = jnp.broadcast_to(mask_BTS.astype(bool), (q_BTNH.shape[0],) + mask_BTS.shape[1:])
-    empty_BT1 = ~mask_BTS.any(-1, keepdims=True)
+    any_BT = mask_BTS.any(-1)
     first_S = jnp.arange(mask_BTS.shape[-1]) == 0
-    mask_B1TS = (mask_BTS | (empty_BT1 & first_S))[:, None]
+    mask_B1TS = (mask_BTS | (~any_BT[..., None] & first_S))[:, None]
   out_BTNH = jax.nn.dot_product_attention(q_BTNH, k_BSKH, v_BSKH, mask=mask_B1TS, scale=scale,
                                           implementation='cudnn')
   if mask_BTS is not None:
-    out_BTNH = jnp.where(mask_BTS.any(-1)[:, :, None, None], out_BTNH, 0).astype(q_BTNH.dtype)
+    out_BTNH = jnp.where(any_BT[:, :, None, None], out_BTNH, 0).astype(q_BTNH.dtype)
   return out_BTNH
 
 

@@ -18,12 +18,12 @@ def _qkv(key, b, t, s, n, k, h, dtype):
 def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   q, k, v = _qkv(jax.random.key(0), 1, 4, 4, 2, 1, 8, jnp.bfloat16)
   monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
-  assert layers.attention_impl(q, k, v, masked=False) == 'xla'   # the default
+  assert layers.attention_impl(q, k, v) == 'xla'   # the default
   monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
   want = 'cudnn' if jax.default_backend() == 'gpu' else 'xla'
-  assert layers.attention_impl(q, k, v, masked=False) == want
+  assert layers.attention_impl(q, k, v) == want
   # fp32 never goes to cuDNN, whatever the backend
-  assert layers.attention_impl(q.astype(jnp.float32), k.astype(jnp.float32), v.astype(jnp.float32), False) == 'xla'
+  assert layers.attention_impl(q.astype(jnp.float32), k.astype(jnp.float32), v.astype(jnp.float32)) == 'xla'
   monkeypatch.setenv(layers.ATTENTION_ENV, 'flash')
   with pytest.raises(ValueError, match=r"NAVID_ATTENTION='flash' unknown; expected one of"):
     layers.attention(q, k, v)
@@ -32,9 +32,9 @@ def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   with pytest.raises(ValueError, match='NAVID_ATTENTION=cudnn cannot run here: '):
     layers.attention(q3, k3, v3, jnp.ones((3, 5), bool))
   monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
-  assert layers.attention_impl(q3, k3, v3, masked=False) == 'xla'  # odd T (ViT-g's 257 tokens)
+  assert layers.attention_impl(q3, k3, v3) == 'xla'  # odd T (ViT-g's 257 tokens)
   monkeypatch.setenv(layers.ATTENTION_ENV, 'xla')
-  assert layers.attention_impl(q, k, v, masked=False) == 'xla'
+  assert layers.attention_impl(q, k, v) == 'xla'
 
 
 def _case(t, s, n, k, h, masked):
