@@ -257,6 +257,36 @@ def _error_row(base: Row, e: BaseException) -> Row:
   return dict(base, error=f'{type(e).__name__}: {e}'[:2000], trace=traceback.format_exc(limit=6)[-3000:])
 
 
+def _is_oom(e: BaseException) -> bool:
+  return 'RESOURCE_EXHAUSTED' in str(e) or 'Out of memory' in str(e)
+
+
+def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state, counts, peak):
+  """Every bucket at `sb` rows per step. Returns (rows + [state], parts or None, oom): parts
+  (bucket samples, step seconds, FLOPs, row) only when every bucket ran; oom when a bucket
+  ran out of device memory (its row says so, and that the pass is retried at sb // 2)."""
+  rows, parts = [], []
+  for k, g in enumerate(groups):
+    base = dict(common, mode='per_sample', batch=sb,
+                bucket=f'{k}: t {trajs[0]["steps"][g[0]]}..{trajs[0]["steps"][g[-1]]}')
+    samples = [(trajs[(r // len(g)) % len(trajs)], int(g[r % len(g)])) for r in range(sb)]
+    try:
+      batch, stats = per_sample_batch(tp, cfg, samples, jax.random.fold_in(key, 2 + k), args.pad_multiple)
+      dens = mask_density(batch.meta, cfg.history_capacity)
+      tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
+      fl = step_flops(cfg, counts, sb, stats['seq_len'], stats['frames'], dens)
+      rows.append(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met))
+      parts.append((len(g), tm['ms_median'] * 1e-3, fl, rows[-1]))
+      del batch
+    except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
+      oom = _is_oom(e)
+      row = _error_row(base, e)
+      if oom and sb > 1 and args.oom_halving:
+        row['error'] = f'out of memory at {sb} rows per step; the pass runs again at {sb // 2}: ' + row['error']
+      return rows + [row, state], None, oom
+  return rows + [state], parts, False
+
+
 def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: float) -> list[Row]:
   """Packed and per-sample rows of one config; each failing config (OOM, ...) becomes a
   row with `error` and the others go on."""
@@ -294,25 +324,19 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
       return rows + [_error_row(dict(common, mode='init'), e2)]
   nq = len(trajs[0]['steps'])
   groups = [g for g in np.array_split(np.arange(nq), min(args.buckets, nq)) if len(g)]
-  parts = []
-  for k, g in enumerate(groups):
-    base = dict(common, mode='per_sample', batch=args.sample_batch,
-                bucket=f'{k}: t {trajs[0]["steps"][g[0]]}..{trajs[0]["steps"][g[-1]]}')
-    samples = [(trajs[(r // len(g)) % len(trajs)], int(g[r % len(g)])) for r in range(args.sample_batch)]
-    try:
-      batch, stats = per_sample_batch(tp, cfg, samples, jax.random.fold_in(key, 2 + k), args.pad_multiple)
-      dens = mask_density(batch.meta, cfg.history_capacity)
-      tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
-      fl = step_flops(cfg, counts, args.sample_batch, stats['seq_len'], stats['frames'], dens)
-      rows.append(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met))
-      parts.append((len(g), tm['ms_median'] * 1e-3, fl, rows[-1]))
-      del batch
-    except Exception as e:  # noqa: BLE001
-      rows.append(_error_row(base, e))
-      parts = None  # no pass figure without every bucket
+  sb = args.sample_batch
+  while True:  # out of memory: halve the per-sample rows and run every bucket again
+    prow, parts, oom = _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state, counts, peak)
+    state = prow.pop()
+    rows += prow
+    if not (oom and sb > 1 and args.oom_halving):
       break
+    sb //= 2
+    try:
+      state = fresh()  # a failed step may have consumed the donated state
+    except Exception as e:  # noqa: BLE001
+      return rows + [_error_row(dict(common, mode='init'), e)]
   if parts:  # a pass over every query step: bucket k runs n_k / rows steps per trajectory
-    sb = args.sample_batch
     t_all = sum(n * s / sb for n, s, _, _ in parts)
     fl_all = sum(n * f['total'] / sb for n, _, f, _ in parts)
     us_all = sum(n * f['useful'] / sb for n, _, f, _ in parts)
@@ -375,6 +399,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--traj-len', type=int, default=64)
   ap.add_argument('--queries', type=int, default=25, help='query steps per trajectory')
   ap.add_argument('--instr-len', type=int, default=40, help='instruction tokens (capped by the preset)')
+  ap.add_argument('--no-oom-halving', dest='oom_halving', action='store_false',
+                  help='per-sample: record an out-of-memory bucket as an error instead of halving '
+                       '--sample-batch and running the pass again (samples/s is per sample either way)')
   ap.add_argument('--buckets', type=int, default=4, help='per-sample length buckets (compiles)')
   ap.add_argument('--pad-multiple', type=int, default=64)
   ap.add_argument('--iters', type=int, default=10)

@@ -10,12 +10,13 @@ logits and softmax run in fp32.
 Two implementations, the same function: `xla` (the einsum/softmax below, T x S logits
 materialised in fp32) and `cudnn` (`jax.nn.dot_product_attention`'s cuDNN flash kernel,
 a boolean mask passed as an additive bias). The environment variable NAVID_ATTENTION
-picks one at trace time: `xla` (default); `auto` takes cuDNN where it applies (GPU,
-bf16/fp16 q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward
-refuses odd lengths) and XLA elsewhere; `cudnn` forces it (an error naming why where it
-cannot apply). XLA stays the default until the cuDNN path has passed its GPU test
-(tests/model/test_attention.py) in its present form: its first GPU run found NaN gradients
-for rows with no allowed key and odd lengths refused in the backward, both handled now.
+picks one at trace time: `auto` (default) takes cuDNN where it applies (GPU, bf16/fp16
+q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward refuses odd
+lengths) and XLA elsewhere (every CPU run); `xla` forces the einsum path; `cudnn` forces
+cuDNN (an error naming why where it cannot apply). The cuDNN path passed its GPU test
+(tests/model/test_attention.py: forward and gradients against XLA, masks, GQA, rows with
+no allowed key) on an NVIDIA H100 on 2026-12-13; `navid_7b` prefill-1536 takes 42.8 ms
+with it against 56.3 ms with XLA (experiments/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str
 
 def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str:
   """'xla' or 'cudnn' for these operands under $NAVID_ATTENTION (see the module doc)."""
-  choice = os.environ.get(ATTENTION_ENV, 'xla') or 'xla'
+  choice = os.environ.get(ATTENTION_ENV, 'auto') or 'auto'
   if choice not in ATTENTION_IMPLS:
     raise ValueError(f'{ATTENTION_ENV}={choice!r} unknown; expected one of {ATTENTION_IMPLS}')
   if choice == 'xla':

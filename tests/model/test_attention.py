@@ -17,10 +17,10 @@ def _qkv(key, b, t, s, n, k, h, dtype):
 
 def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   q, k, v = _qkv(jax.random.key(0), 1, 4, 4, 2, 1, 8, jnp.bfloat16)
-  monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
-  assert layers.attention_impl(q, k, v) == 'xla'   # the default
-  monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
   want = 'cudnn' if jax.default_backend() == 'gpu' else 'xla'
+  monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
+  assert layers.attention_impl(q, k, v) == want    # the default is auto
+  monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
   assert layers.attention_impl(q, k, v) == want
   # fp32 never goes to cuDNN, whatever the backend
   assert layers.attention_impl(q.astype(jnp.float32), k.astype(jnp.float32), v.astype(jnp.float32)) == 'xla'

@@ -110,6 +110,33 @@ def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
   assert res['summary']['tiny']['speedup'] is None
 
 
+
+def test_per_sample_oom_halves_rows(stub_step, monkeypatch, tmp_path):
+  """A per-sample bucket out of device memory: the whole pass runs again at half the rows
+  (the GPU run of 100 rows needed 51 GiB for `base`), down to the size that fits; the
+  pass figure and the speedup come from that size. --no-oom-halving records the error."""
+  real = bench_train.time_steps
+
+  def fits(step, state, batch, iters, warmup):
+    rows = batch.meta.ids.shape[0]
+    if rows > 1:  # the per-sample batches (packed: --batch 1, one row)
+      raise RuntimeError(f'RESOURCE_EXHAUSTED: Out of memory while trying to allocate ({rows} rows)')
+    return real(step, state, batch, iters, warmup)
+
+  monkeypatch.setattr(bench_train, 'time_steps', fits)
+  res = bench_train.main(SMALL + ['--buckets', '1', '--sample-batch', '4', '--out', str(tmp_path / 'a.json')])
+  rows = res['rows']
+  errs = [r for r in rows if 'error' in r]
+  assert [r['batch'] for r in errs] == [4, 2]
+  assert 'the pass runs again at 2' in errs[0]['error'] and 'the pass runs again at 1' in errs[1]['error']
+  ok = [r for r in rows if r['mode'] == 'per_sample' and 'error' not in r]
+  assert [(r['batch'], r['bucket']) for r in ok] == [(1, '0: t 0..7'), (1, 'all (pass)')]
+  assert res['summary']['tiny']['speedup'] > 0
+  res = bench_train.main(SMALL + ['--buckets', '1', '--sample-batch', '4', '--no-oom-halving',
+                                  '--out', str(tmp_path / 'b.json')])
+  assert [r['batch'] for r in res['rows'] if 'error' in r] == [4]
+  assert 'runs again' not in res['rows'][-1]['error'] and res['summary']['tiny']['speedup'] is None
+
 @pytest.mark.slow
 def test_real_train_step_end_to_end(tmp_path):
   """The real jitted AdamW step (minutes on a loaded 2-core CPU: two compiles)."""
