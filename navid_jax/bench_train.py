@@ -257,6 +257,14 @@ def _error_row(base: Row, e: BaseException) -> Row:
   return dict(base, error=f'{type(e).__name__}: {e}'[:2000], trace=traceback.format_exc(limit=6)[-3000:])
 
 
+def _emit(row: Row) -> Row:
+  """Print one row as soon as it is measured (flushed: a bench killed by a time limit keeps
+  what it measured in its log); returns it."""
+  keys = ('preset', 'mode', 'bucket', 'batch', 'seq_len', 'step_ms', 'samples_per_s', 'mfu_pct', 'error')
+  print('row: ' + '  '.join(f'{k}={_cell(row[k])[:160]}' for k in keys if k in row), flush=True)
+  return row
+
+
 def _is_oom(e: BaseException) -> bool:
   return 'RESOURCE_EXHAUSTED' in str(e) or 'Out of memory' in str(e)
 
@@ -275,7 +283,7 @@ def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
       dens = mask_density(batch.meta, cfg.history_capacity)
       tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
       fl = step_flops(cfg, counts, sb, stats['seq_len'], stats['frames'], dens)
-      rows.append(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met))
+      rows.append(_emit(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met)))
       parts.append((len(g), tm['ms_median'] * 1e-3, fl, rows[-1]))
       del batch
     except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
@@ -283,7 +291,7 @@ def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
       row = _error_row(base, e)
       if oom and sb > 1 and args.oom_halving:
         row['error'] = f'out of memory at {sb} rows per step; the pass runs again at {sb // 2}: ' + row['error']
-      return rows + [row, state], None, oom
+      return rows + [_emit(row), state], None, oom
   return rows + [state], parts, False
 
 
@@ -306,7 +314,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     counts = flop_counts(state.params)
     common['params'] = model.num_params(state.params)
   except Exception as e:  # noqa: BLE001
-    return [_error_row(dict(common, mode='init'), e)]
+    return [_emit(_error_row(dict(common, mode='init'), e))]
   rows: list[Row] = []
   base = dict(common, mode='packed', batch=args.batch, bucket='all')
   try:
@@ -314,10 +322,10 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     dens = mask_density(batch.meta, cfg.history_capacity)
     tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
     fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens)
-    rows.append(_row(base, dict(stats, mask_density=dens), tm, fl, peak, met))
+    rows.append(_emit(_row(base, dict(stats, mask_density=dens), tm, fl, peak, met)))
     del batch
   except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
-    rows.append(_error_row(base, e))
+    rows.append(_emit(_error_row(base, e)))
     try:
       state = fresh()  # a failed step may have consumed the donated state
     except Exception as e2:  # noqa: BLE001
@@ -342,12 +350,12 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     us_all = sum(n * f['useful'] / sb for n, _, f, _ in parts)
     tok_all = sum(n * r['seq_len'] for n, _, _, r in parts)
     real_all = sum(n * r['real_tokens'] / sb for n, _, _, r in parts)
-    rows.append(dict(common, mode='per_sample', batch=sb, bucket='all (pass)', samples_per_step=sb,
+    rows.append(_emit(dict(common, mode='per_sample', batch=sb, bucket='all (pass)', samples_per_step=sb,
                      step_ms=1e3 * t_all * sb / nq, samples_per_s=nq / t_all,
                      tokens_per_s=tok_all / t_all, real_tokens_per_s=real_all / t_all,
                      tflop_per_step=fl_all * sb / nq / 1e12, gflop_per_sample=fl_all / nq / 1e9,
                      mfu_pct=100 * fl_all / t_all / peak,
-                     mfu_useful_pct=100 * us_all / t_all / peak))
+                     mfu_useful_pct=100 * us_all / t_all / peak)))
   del state
   return rows
 
@@ -434,18 +442,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
   args = parse_args(argv)
   dev = jax.devices()[0]
   peak = matmul_rate(args.peak_n, jnp.dtype(args.dtype))
+  head = (f'device: {dev.device_kind} ({dev.platform}, jax {jax.__version__}); measured {peak["dtype"]} '
+          f'matmul {peak["n"]}^3: {peak["flops_per_s"] / 1e12:.1f} TFLOP/s')
+  print(head, flush=True)
   rows: list[Row] = []
   for name in [x for x in args.presets.split(',') if x]:
     try:
       cfg = override(dataclasses.replace(PRESETS[name], dtype=args.dtype, remat=args.remat), args.set)
     except ValueError as e:
-      rows.append(dict(preset=name, mode='config', error=str(e)))
+      rows.append(_emit(dict(preset=name, mode='config', error=str(e))))
       continue
     rows += bench_preset(name, cfg, args, peak['flops_per_s'])
   result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
                 args=vars(args), matmul_peak=peak, rows=rows, summary=summarize(rows))
-  print(f'device: {dev.device_kind} ({dev.platform}, jax {jax.__version__}); measured {peak["dtype"]} '
-        f'matmul {peak["n"]}^3: {peak["flops_per_s"] / 1e12:.1f} TFLOP/s')
+  print(head)
   print(table(rows))
   for name, s in result['summary'].items():
     sp = 'n/a' if s['speedup'] is None else f'{s["speedup"]:.2f}x'

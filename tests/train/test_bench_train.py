@@ -95,6 +95,9 @@ def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
   assert saved['matmul_peak']['flops_per_s'] > 0
   assert len(stub_step) == 3 and stub_step[0][1][1] == 8  # packed carries every frame
   text = capsys.readouterr().out
+  # each row is also printed (flushed) as soon as it is measured, before the table
+  assert sum(line.startswith('row: ') for line in text.splitlines()) == len(rows)
+  assert text.index('row: ') < text.index('mfu_useful_pct')
   assert jax.devices()[0].device_kind in text and 'mfu_pct' in text
 
 
