@@ -209,6 +209,18 @@ def _fmt(v: Any) -> str:
   return str(v)
 
 
+class _Rows(list):
+  """The result rows; each group added with += is also printed at once (flushed), so a
+  benchmark killed by a time limit keeps in its log what it had measured."""
+
+  def __iadd__(self, new):
+    for r in new:
+      print('row: ' + '  '.join(f'{k}={r[k]}' for k in ('model', 'impl', 'phase', 'tokens', 'ms_median')
+                                if k in r), flush=True)
+    self.extend(new)
+    return self
+
+
 def main(argv: list[str] | None = None,
          hooks: Iterable[Callable[[argparse.Namespace], list[Row]]] | None = None) -> dict[str, Any]:
   """CLI entry: prints the table, writes JSON to --out, returns the result dict.
@@ -242,7 +254,9 @@ def main(argv: list[str] | None = None,
   torch_ref = args.torch != 'off'
   if args.torch == 'on':
     import torch  # noqa: F401  (fail loudly when asked for and missing)
-  rows: list[Row] = []
+  dev = jax.devices()[0]
+  print(f'device: {dev.platform}:{dev.device_kind}  (jax {jax.__version__})', flush=True)
+  rows = _Rows()
   for name in [x for x in args.presets.split(',') if x]:
     if name not in PRESETS:
       raise SystemExit(f'unknown preset {name!r}; expected one of {sorted(PRESETS)}')
@@ -255,7 +269,7 @@ def main(argv: list[str] | None = None,
                       [a for a in args.attention.split(',') if a])
   for hook in hooks:
     rows += hook(args)
-  dev = jax.devices()[0]
+  rows = list(rows)
   result = {'device': f'{dev.platform}:{dev.device_kind}', 'jax': jax.__version__,
             'args': vars(args), 'rows': rows}
   print(f'device: {result["device"]}  (jax {jax.__version__})')

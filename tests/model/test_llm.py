@@ -230,7 +230,7 @@ def test_navid_7b_llm_parameter_count_by_eval_shape():
   assert shapes['layers_31']['self_attn']['q_proj']['kernel'].shape == (4096, 4096)
 
 
-def test_bench_model_cli_smoke(tmp_path):
+def test_bench_model_cli_smoke(tmp_path, capsys):
   from navid_jax import bench_model
   out = tmp_path / 'bench.json'
   res = bench_model.main(['--presets', 'tiny', '--prefill', '16', '--iters', '1', '--warmup', '1',
@@ -242,3 +242,8 @@ def test_bench_model_cli_smoke(tmp_path):
   assert rows[0]['params'] == llm.param_count(jax.eval_shape(
       lambda k: llm.init_params(PRESETS['tiny'].llm, k), jax.random.key(0)))
   assert all(r['ms_median'] > 0 for r in rows)
+  text = capsys.readouterr().out  # every row also printed as it is measured, before the table
+  assert sum(line.startswith('row: ') for line in text.splitlines()) == len(rows)
+  lines = text.splitlines()
+  header = next(i for i, line in enumerate(lines) if line.startswith('model '))
+  assert max(i for i, line in enumerate(lines) if line.startswith('row: ')) < header
