@@ -4,11 +4,12 @@ Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D widt
 V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + A*La):
+Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(A*Lc, La)):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
   [P, P + (C+1)*Nh)      ring: history frame k at P + (k mod (C+1))*Nh
   [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
-  [.., + A*La)           answer tokens (greedy) or the A answer candidates
+  [.., + max(A*Lc, La))  answer tokens (greedy, at most La = max_answer_len) or the A answer
+                         candidates (each Lc = the longest candidate's tokens, not La)
 Every slot carries the `sequence.TokenMeta` fields that matter for the mask (kind, frame,
 branch, cand, pos), and masks come from `sequence.attention_mask`, so what the agent
 attends to is what the packed training sequence showed, also after the ring wraps.
@@ -109,16 +110,21 @@ class Agent:
     self.lq_sfx = agent_cfg.suffix_instruction_len or cfg.max_instruction_len
     self.Ls = sequence.suffix_capacity(tp, self.lq_sfx)
     ids, mask, _ = actions.candidate_batch(tokenizer, cfg.actions, cfg.max_answer_len)
+    # The candidate table is only as long as its longest answer (at navid_7b with the bench
+    # tokenizer 10 of max_answer_len 16 tokens): pad columns would only cost LLM tokens.
+    lc = int(mask.sum(axis=1).max())
+    ids, mask = ids[:, :lc], mask[:, :lc]
     self.cand_ids, self.cand_mask = jnp.asarray(ids), jnp.asarray(mask)
     self.cand_sib = jnp.asarray(actions.candidate_siblings(ids, mask))
-    self.A, self.La = ids.shape
+    self.A, self.Lc = ids.shape
+    self.La = cfg.max_answer_len
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
     self.ring0 = self.P
     self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
     self.sfx0 = self.P + self.R * self.nh
     self.ans0 = self.sfx0 + self.Ls
-    self.S = self.ans0 + self.A * self.La
+    self.S = self.ans0 + max(self.A * self.Lc, self.La)  # the same S in both decode modes
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
     if last_pos >= cfg.llm.max_len:
       raise ValueError(f'max_steps={agent_cfg.max_steps} needs positions up to {last_pos}, beyond '
@@ -297,8 +303,8 @@ class Agent:
     return cache, slots, action, logits, answer, invalid
 
   def _candidate_tokens(self, params, t, pos_last, need):
-    """(meta, embeddings, slots) of all A valid answers after the suffix, [B, A*La]."""
-    b, a, la = t.shape[0], self.A, self.La
+    """(meta, embeddings, slots) of all A valid answers after the suffix, [B, A*Lc]."""
+    b, a, la = t.shape[0], self.A, self.Lc
     ids = jnp.broadcast_to(self.cand_ids.reshape(1, a * la), (b, a * la))
     real = jnp.broadcast_to(self.cand_mask.reshape(1, a * la), (b, a * la)) & need[:, None]
     k = jnp.tile(jnp.arange(la), a)
@@ -311,7 +317,7 @@ class Agent:
 
   def _choose(self, params, hidden_cand, logits_last, key):
     """Score the A candidates (`AgentConfig.score`) and pick one."""
-    b, a, la = hidden_cand.shape[0], self.A, self.La
+    b, a, la = hidden_cand.shape[0], self.A, self.Lc
     lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand).reshape(b, a, la, -1)
     aligned = jnp.concatenate([jnp.broadcast_to(logits_last[:, None, None], (b, a, 1, lg.shape[-1])),
                                lg[:, :, :-1]], axis=2)
