@@ -4,12 +4,14 @@ Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D widt
 V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(A*Lc, La)):
+Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La)):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
   [P, P + (C+1)*Nh)      ring: history frame k at P + (k mod (C+1))*Nh
   [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
-  [.., + max(A*Lc, La))  answer tokens (greedy, at most La = max_answer_len) or the A answer
-                         candidates (each Lc = the longest candidate's tokens, not La)
+  [.., + max(Lp + A*Lt, La))  answer tokens (greedy, at most La = max_answer_len) or the
+                         A answer candidates: the Lp leading tokens all of them share ("The
+                         next action is") once, then each candidate's tail of at most Lt
+                         tokens (Lp + Lt = Lc, the longest candidate, not La)
 Every slot carries the `sequence.TokenMeta` fields that matter for the mask (kind, frame,
 branch, cand, pos), and masks come from `sequence.attention_mask`, so what the agent
 attends to is what the packed training sequence showed, also after the ring wraps.
@@ -67,6 +69,8 @@ class Info(NamedTuple):
   logits: jax.Array         # f32[B,V] next-token logits after the suffix (first answer token)
   answer: jax.Array         # i32[B,La] greedy answer tokens (pad where candidate mode)
   invalid: jax.Array        # bool[B] greedy answer did not parse (executed as stop)
+  scores: jax.Array         # f32[B,A] candidate scores (AgentConfig.score; 0 in greedy mode
+                            #   and where not queried), in actions.all_actions order
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +87,10 @@ class AgentConfig:
   # The suffix is padded to this, so sizing it to the instructions in use (e.g. 64 for R2R
   # with a 256-token model limit) shrinks every query's LLM pass; longer ones are refused.
   suffix_instruction_len: int = 0
+  # Candidate mode: the leading tokens every candidate answer shares ("The next action is")
+  # go through the LLM once, not once per candidate (the same hidden states: the tails
+  # attend to them as to their own; at navid_7b 100 -> 64 candidate tokens per query).
+  share_answer_prefix: bool = True
 
   def __post_init__(self):
     if self.suffix_instruction_len < 0:
@@ -118,13 +126,20 @@ class Agent:
     self.cand_sib = jnp.asarray(actions.candidate_siblings(ids, mask))
     self.A, self.Lc = ids.shape
     self.La = cfg.max_answer_len
+    lp = 0  # shared leading tokens, leaving every candidate at least one token of its own
+    if agent_cfg.share_answer_prefix:
+      while (lp + 1 < mask.sum(axis=1).min() and (ids[:, lp] == ids[0, lp]).all()):
+        lp += 1
+    self.Lp, self.Lt = lp, lc - lp
+    self.cand_shared = jnp.asarray(ids[0, :lp])
+    self.cand_tail_ids, self.cand_tail_mask = jnp.asarray(ids[:, lp:]), jnp.asarray(mask[:, lp:])
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
     self.ring0 = self.P
     self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
     self.sfx0 = self.P + self.R * self.nh
     self.ans0 = self.sfx0 + self.Ls
-    self.S = self.ans0 + max(self.A * self.Lc, self.La)  # the same S in both decode modes
+    self.S = self.ans0 + max(self.Lp + self.A * self.Lt, self.La)  # the same S in both decode modes
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
     if last_pos >= cfg.llm.max_len:
       raise ValueError(f'max_steps={agent_cfg.max_steps} needs positions up to {last_pos}, beyond '
@@ -233,9 +248,10 @@ class Agent:
     def append_only():
       _, cache, slots = self._run(params, state.cache, state.slots, hm, hist_BND, ring)
       return (cache, slots, jnp.full((b,), -1, jnp.int32), jnp.zeros((b, v), jnp.float32),
-              jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool))
+              jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool),
+              jnp.zeros((b, self.A), jnp.float32))
 
-    cache, slots, action, logits, answer, invalid = jax.lax.cond(
+    cache, slots, action, logits, answer, invalid, scores = jax.lax.cond(
         jnp.any(need), lambda: self._query(params, state, hist, cur_BND, need, kq), append_only)
     action = jnp.where(need, action, -1)
     # Fill the queue where queried (an invalid greedy answer executes as stop).
@@ -256,7 +272,8 @@ class Agent:
     done = state.done | (live & (prim == 0))
     new = state._replace(cache=cache, slots=slots, t=t + live, queue=queue, qlen=qlen,
                          steps=state.steps + live, done=done)
-    return new, prim, Info(need, action, logits, answer, invalid)
+    scores = jnp.where(need[:, None], scores, 0.0)
+    return new, prim, Info(need, action, logits, answer, invalid, scores)
 
   def _query(self, params, state: AgentState, hist, cur_BND, need, key):
     """One LLM pass over [frame t's history tokens, the suffix, (the A candidates)] for the
@@ -292,7 +309,7 @@ class Agent:
     h_last = jnp.take_along_axis(h_sfx, state.sfx_last[:, None, None], axis=1)
     logits = llm.logits_from_hidden(params['llm'], cfg.llm, h_last)[:, 0]
     if self.acfg.decode == 'candidates':
-      action = self._choose(params, hidden[:, self.nh + self.Ls:], logits, key)
+      action, scores = self._choose(params, hidden[:, self.nh + self.Ls:], logits, key)
       answer = jnp.full((b, self.La), self.tp.pad_id, jnp.int32)
       invalid = jnp.zeros((b,), bool)
     else:
@@ -300,33 +317,43 @@ class Agent:
       action = jax.pure_callback(self._parse_host, jax.ShapeDtypeStruct((b,), jnp.int32), answer)
       invalid = need & (action < 0)
       action = jnp.where(invalid, 0, action)
-    return cache, slots, action, logits, answer, invalid
+      scores = jnp.zeros((b, self.A), jnp.float32)
+    return cache, slots, action, logits, answer, invalid, scores
 
   def _candidate_tokens(self, params, t, pos_last, need):
-    """(meta, embeddings, slots) of all A valid answers after the suffix, [B, A*Lc]."""
-    b, a, la = t.shape[0], self.A, self.Lc
-    ids = jnp.broadcast_to(self.cand_ids.reshape(1, a * la), (b, a * la))
-    real = jnp.broadcast_to(self.cand_mask.reshape(1, a * la), (b, a * la)) & need[:, None]
-    k = jnp.tile(jnp.arange(la), a)
-    cand = jnp.repeat(jnp.arange(a), la)
-    fill = lambda x: jnp.broadcast_to(x, (b, a * la))
-    meta = TokenMeta(ids, None, None, None, jnp.where(real, BRANCH, PAD), fill(t[:, None]), fill(t[:, None]),
-                     fill(cand[None]), pos_last[:, None] + 1 + k[None], None, None)
-    emb = llm.embed(params['llm'], ids, self.cfg.compute_dtype)
-    return meta, emb, fill(self.ans0 + jnp.arange(a * la)[None])
+    """(meta, embeddings, slots) after the suffix, [B, Lp + A*Lt]: the Lp shared leading
+    tokens (cand -1: part of the branch, seen by every candidate) and each candidate's tail
+    (cand a: it sees the branch and its own tokens), at the positions of the whole answer."""
+    b, a, lp, lt = t.shape[0], self.A, self.Lp, self.Lt
+    ids = jnp.concatenate([self.cand_shared, self.cand_tail_ids.reshape(a * lt)])
+    real = jnp.concatenate([jnp.ones((lp,), bool), self.cand_tail_mask.reshape(a * lt)])
+    k = jnp.concatenate([jnp.arange(lp), lp + jnp.tile(jnp.arange(lt), a)])
+    cand = jnp.concatenate([jnp.full((lp,), -1), jnp.repeat(jnp.arange(a), lt)])
+    n = lp + a * lt
+    fill = lambda x: jnp.broadcast_to(x, (b, n))
+    real = fill(real[None]) & need[:, None]
+    meta = TokenMeta(fill(ids[None]), None, None, None, jnp.where(real, BRANCH, PAD), fill(t[:, None]),
+                     fill(t[:, None]), fill(cand[None]), pos_last[:, None] + 1 + k[None], None, None)
+    emb = llm.embed(params['llm'], fill(ids[None]), self.cfg.compute_dtype)
+    return meta, emb, fill(self.ans0 + jnp.arange(n)[None])
 
   def _choose(self, params, hidden_cand, logits_last, key):
-    """Score the A candidates (`AgentConfig.score`) and pick one."""
-    b, a, la = hidden_cand.shape[0], self.A, self.Lc
-    lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand).reshape(b, a, la, -1)
-    aligned = jnp.concatenate([jnp.broadcast_to(logits_last[:, None, None], (b, a, 1, lg.shape[-1])),
-                               lg[:, :, :-1]], axis=2)
+    """Score the A candidates (`AgentConfig.score`) and pick one: (action i32[B], scores
+    f32[B,A]). hidden_cand [B, Lp + A*Lt, D] as `_candidate_tokens` lays them out."""
+    b, a, lp, lt = hidden_cand.shape[0], self.A, self.Lp, self.Lt
+    lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand)
+    v = lg.shape[-1]
+    # Token j of every candidate is predicted from the position before it: the suffix's last
+    # token for j = 0, the shared tokens for j <= Lp, the candidate's own tail after that.
+    head = jnp.concatenate([logits_last[:, None], lg[:, :lp]], axis=1)             # [B, Lp+1, V]
+    tail = lg[:, lp:].reshape(b, a, lt, v)[:, :, :-1]                               # [B, A, Lt-1, V]
+    aligned = jnp.concatenate([jnp.broadcast_to(head[:, None], (b, a, lp + 1, v)), tail], axis=2)
     scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask, self.acfg.score, self.cand_sib)
     if self.acfg.temperature > 0:
       action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)
     else:
       action = jnp.argmax(scores, -1)
-    return action.astype(jnp.int32)
+    return action.astype(jnp.int32), scores
 
   def _greedy(self, params, cache, slots, logits_last, t, pos_last, need, key):
     """Free decoding of at most La tokens with the KV cache (greedy, or sampled with

@@ -3,7 +3,8 @@ length, beside a NaVid-style no-cache baseline, and batched steps/s.
 
 Axis legend: B episodes, h history frames, S cache slots, L layers, K kv heads, H head
 dim, T sequence tokens, La answer tokens (greedy's most), Lc tokens of the longest candidate
-answer, A actions, Ls suffix tokens, Nh history tokens.
+answer, Lp of them shared by all candidates, Lt = Lc - Lp, A actions, Ls suffix tokens, Nh
+history tokens.
 
 Latency (`--preset`, default navid_7b: EVA ViT-g/14 at 224 px + Vicuna-7B, random bf16
 weights made on device), B = 1, at each history length h of `--hist`:
@@ -61,7 +62,7 @@ def cache_info(ag: agent_lib.Agent, batch: int = 1) -> dict[str, Any]:
   """Slot layout and bytes of the agent's KV cache (k and v) for `batch` episodes."""
   c = ag.cfg.llm
   per_slot = c.depth * 2 * c.kv_heads * c.head_dim * jnp.dtype(ag.cfg.compute_dtype).itemsize
-  return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, Lc=ag.Lc, S=ag.S,
+  return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, Lc=ag.Lc, Lp=ag.Lp, Lt=ag.Lt, S=ag.S,
               bytes_per_slot=per_slot,
               bytes_per_episode=ag.S * per_slot, bytes=batch * ag.S * per_slot)
 
@@ -257,10 +258,11 @@ def step_costs(bench: _Bench, peak_flops: float, bandwidth: float) -> dict[str, 
   llm_bytes = param_bytes(p['llm'])
   other_bytes = param_bytes(p) - llm_bytes
   out = {}
-  # The query is one LLM pass over [history append, suffix, (A*Lc candidates)]; greedy then
+  # The query is one LLM pass over [history append, suffix, (Lp shared + A*Lt candidate
+  # tokens)]; greedy then
   # runs at most La - 1 one-token decode passes (none on the last token picked).
   modes = (('greedy', ag.La, ag.nh + ag.Ls + ag.La - 1, ag.La),
-           ('candidates', 1, ag.nh + ag.Ls + ag.A * ag.Lc, 1 + ag.A * ag.Lc))
+           ('candidates', 1, ag.nh + ag.Ls + ag.Lp + ag.A * ag.Lt, 1 + ag.Lp + ag.A * ag.Lt))
   for mode, passes, tokens, logit_tokens in modes:
     flops = 2 * body * tokens + 2 * head * logit_tokens + vis_flops
     out[mode] = dict(llm_passes=passes, llm_tokens=tokens, flops=float(flops),
@@ -277,8 +279,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   ag = bench.agents['candidates']
   c = cache_info(ag)
   rows.header.update(cache=c, param_dtype=jnp.dtype(jax.tree_util.tree_leaves(bench.params)[0].dtype).name)
-  print(f'[{args.preset}] cache: S = P + (C+1)*Nh + Ls + max(A*Lc, La) = {c["P"]} + {c["R"]}*{c["Nh"]} + {c["Ls"]} + '
-        f'max({c["A"]}*{c["Lc"]}, {c["La"]}) = {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
+  print(f'[{args.preset}] cache: S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La) = {c["P"]} + {c["R"]}*{c["Nh"]} + '
+        f'{c["Ls"]} + max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) = {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
         f'{c["bytes_per_episode"] / 2**30:.3f} GiB per episode', flush=True)
   if hist[-1] > ag.C:
     print(f'warning: history {hist[-1]} > ring capacity {ag.C}: the window holds only {ag.C} frames')

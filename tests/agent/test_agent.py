@@ -72,21 +72,30 @@ def test_agent_logits_equal_from_scratch_forward(setup, batched):
 
 
 def test_candidate_scores_equal_from_scratch(setup):
-  """The chosen candidate is the argmax of per-candidate log-likelihoods computed without cache."""
+  """The agent's candidate scores (Info.scores, its default 'trie' score; the shared answer
+  prefix "The next action is" computed once for all candidates) equal those of per-candidate
+  logits computed without cache, one full sequence per candidate; the choice is their argmax,
+  and also the argmax of the from-scratch log-likelihoods ('sum')."""
   tok, cfg, params, ag, instr, frames, forced = setup
+  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and ag.S == ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)
   st = ag.reset(params, instr[:1])
   st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
   ids, msk = helpers.instruction_arrays(cfg, instr[:1])
   hist, cur = model.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
-  scores = []
+  sums, aligned = [], []
   for a in actions.all_actions(cfg.actions):
     ans = actions.answer_ids(tok, a, cfg.actions)
     m = sequence.build_step(ag.tp, 0, ag.tp.nav_prompt(instr[0]), ans, length=L)
     lg, _ = _forward(params, cfg, m, hist, cur)
     logp = jax.nn.log_softmax(lg[0], -1)
-    sel = m.target >= 0
-    scores.append(float(jnp.sum(logp[np.nonzero(sel)[0], m.target[sel]])))
-  assert int(info.action[0]) == int(np.argmax(scores))
+    sel = np.nonzero(m.target >= 0)[0]
+    sums.append(float(jnp.sum(logp[sel, m.target[sel]])))
+    aligned.append(np.pad(np.asarray(lg[0, sel]), ((0, ag.Lc - len(sel)), (0, 0))))
+  ref = actions.score_candidates(jnp.asarray(np.stack(aligned)), ag.cand_ids, ag.cand_mask, 'trie', ag.cand_sib)
+  np.testing.assert_allclose(info.scores[0], ref, atol=1e-4)
+  assert int(info.action[0]) == int(np.argmax(ref)) == int(np.argmax(sums))
+  flat = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, share_answer_prefix=False))
+  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and flat.S - flat.ans0 == ag.A * ag.Lc
 
 
 def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):
