@@ -183,15 +183,16 @@ def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_br
                max_answer: int) -> list[sequence.TokenMeta]:
   """Split a trajectory's branches into packed sequences of at most `max_branches`
   branches and `length` tokens (answers longer than max_answer tokens are cut at the end,
-  keeping </s>)."""
+  keeping </s>). A branch is (t, prompt, answer) or (t, prompt, answer, answer_weights)."""
   packs, cur = [], []
-  for t, p, a in branches:
-    a = list(a) if len(a) <= max_answer else list(a[:max_answer - 1]) + [a[-1]]
-    trial = cur + [(t, p, a)]
+  for t, p, a, *aw in branches:
+    cut = lambda x: list(x) if len(x) <= max_answer else list(x[:max_answer - 1]) + [x[-1]]
+    br = (t, p, cut(a), *[cut(x) for x in aw])   # optional per-token weights cut alike
+    trial = cur + [br]
     if cur and (len(trial) > max_branches or
-                sequence.packed_length(tp, [(x, len(y), len(z)) for x, y, z in trial]) > length):
+                sequence.packed_length(tp, [(x[0], len(x[1]), len(x[2])) for x in trial]) > length):
       packs.append(sequence.pack_trajectory(tp, cur, length))
-      trial = [(t, p, a)]
+      trial = [br]
     cur = trial
   if cur:
     packs.append(sequence.pack_trajectory(tp, cur, length))

@@ -49,11 +49,20 @@ class RunConfig:
   mesh: str = ''                 # '' = one device; 'data=4,fsdp=2': sharded (navid_jax.sharding)
   eval_agreement: bool = True    # evaluations also roll out with the expert driving (beta 1)
                                  # and report the agent's agreement with its labels
+  agree_train_episodes: int = 0  # with eval_agreement: also on the first N train episodes
+                                 # (agree_train: does it fit its data, apart from generalising)
+  decision_weight: float = 1.0   # relative loss weight of an action answer's decision tokens
+                                 # (kind, direction, amount: where the answers' trie branches)
+                                 # against its template tokens; each branch still sums to 1
 
   def __post_init__(self):
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
       if getattr(self, name) < 1:
         raise ValueError(f'RunConfig.{name}={getattr(self, name)} must be >= 1')
+    if self.agree_train_episodes < 0:
+      raise ValueError(f'RunConfig.agree_train_episodes={self.agree_train_episodes} must be >= 0')
+    if not self.decision_weight > 0:
+      raise ValueError(f'RunConfig.decision_weight={self.decision_weight} must be > 0')
     if self.cotrain_start < 0:
       raise ValueError(f'RunConfig.cotrain_start={self.cotrain_start} must be >= 0')
     if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
@@ -192,9 +201,31 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   prompt = tp.nav_prompt(ins)
   qs = np.nonzero(traj['query'][:last + 1])[0]
   start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
+  qs = qs[start:start + rc.max_branches]
+  if rc.decision_weight != 1.0:
+    table = answer_weights(tok, cfg.actions, rc.decision_weight)
+    return ins, [(int(t), prompt, *table[int(traj['action'][t])]) for t in qs]
   br = [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(traj['action'][t]), cfg.actions),
-                                            cfg.actions)) for t in qs[start:start + rc.max_branches]]
+                                            cfg.actions)) for t in qs]
   return ins, br
+
+
+_ANSWER_WEIGHTS: dict = {}
+
+
+def answer_weights(tok, acfg, decision_weight: float) -> list[tuple[list[int], list[float]]]:
+  """Per action index: (answer ids, relative per-token loss weights), decision_weight on the
+  tokens where the candidate answers' trie branches (`actions.candidate_siblings`: the
+  tokens the agent's 'trie' score counts: stop/move/turn, left/right, the amount), 1 on the
+  tokens that the ones before them fix ('The next action is', 'cm', '.', </s>)."""
+  ids, mask, _ = actions.candidate_batch(tok, acfg)
+  key = (ids.tobytes(), ids.shape, acfg, float(decision_weight))
+  if key not in _ANSWER_WEIGHTS:
+    choice = actions.candidate_siblings(ids, mask)[..., 1] >= 0       # [A, L]: a real alternative
+    _ANSWER_WEIGHTS[key] = [
+        ([int(x) for x in ids[a][mask[a]]], [decision_weight if c else 1.0 for c in choice[a][mask[a]]])
+        for a in range(ids.shape[0])]
+  return _ANSWER_WEIGHTS[key]
 
 
 def frame_pad(job: Job, ds: data.Dataset) -> int:
@@ -247,11 +278,13 @@ def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
   return _AGENTS[key]
 
 
-def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mesh=None) -> dict:
+def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mesh=None,
+             w_train: pipeline.Worlds | None = None) -> dict:
   """SR/SPL/NE/OS/TL/nDTW at the sim's success radius, with the evaluator's rollout
   (`experiments.evaluation`: metrics only, no frames copied to the host); with
   run.eval_agreement also `agree` / `agree_prior` (`pipeline.expert_agreement` of a
-  rollout on the same worlds with the expert driving)."""
+  rollout on the same worlds with the expert driving), and given `w_train` (training
+  episodes) `agree_train` / `agree_train_prior` the same way on those."""
   from experiments import evaluation  # it imports this module
   ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   policy = evaluation.Policy('navid', 'agent', ag, params)
@@ -266,6 +299,10 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mes
     roll = pipeline.rollout_agent(ag, params, w, job.sim, jax.random.fold_in(key, 1), beta=1.0,
                                   mesh=mesh, keep_frames=False)
     res.update(pipeline.expert_agreement(roll))
+    if w_train is not None:
+      roll = pipeline.rollout_agent(ag, params, w_train, job.sim, jax.random.fold_in(key, 2), beta=1.0,
+                                    mesh=mesh, keep_frames=False)
+      res.update({k.replace('agree', 'agree_train'): v for k, v in pipeline.expert_agreement(roll).items()})
   return res
 
 
@@ -284,7 +321,7 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 
 TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
 TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn', 'agree',
-           'agree_prior')
+           'agree_prior', 'agree_train', 'agree_train_prior')
 
 
 def tb_scalars(rec: dict) -> dict[str, float]:
@@ -345,10 +382,13 @@ def run(job: Job, log=print) -> dict:
   log(f'dataset: {ds.num_trajectories} trajectories, {ds.num_samples} step samples')
   # 3. train.
   w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)
+  n_fit = min(rc.agree_train_episodes, rc.train_episodes) if rc.eval_agreement else 0
+  w_fit = pipeline.worlds('train', list(range(n_fit)), job.sim, rc.seed) if n_fit else None
   mesh = job_mesh(job)  # -- several devices: sharded state, step and batches when set
   if mesh is not None:
     from navid_jax import sharding
     w_eval = pipeline.place_worlds(w_eval, mesh)
+    w_fit = pipeline.place_worlds(w_fit, mesh) if w_fit is not None else None
     template = train_state.abstract_sharded_train_state(cfg, tcfg, mesh)
   else:
     template = train_state.abstract_train_state(cfg, tcfg)
@@ -396,7 +436,7 @@ def run(job: Job, log=print) -> dict:
           f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))
       jlog(rec)
     if step % tcfg.eval_every == 0 or step == tcfg.total_steps:
-      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh)
+      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh, w_train=w_fit)
       log(f'eval step {step} on {rc.eval_split}: ' + ' '.join(f'{k} {v:.3f}' for k, v in result.items()))
       jlog(dict(step=step, eval=result))
       train_state.save(ckpt, state, {'data_position': pos}, metrics=result)
@@ -406,5 +446,5 @@ def run(job: Job, log=print) -> dict:
   tb.close()
   plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   if not result:  # nothing left to train (already finished): evaluate what is there
-    result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh)
+    result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh, w_train=w_fit)
   return result

@@ -152,8 +152,11 @@ def _hist_frame(b: _Builder, tp: Template, k: int) -> None:
 
 
 def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int],
-            answer: Sequence[int] | None) -> None:
-  """Branch tokens for the query at frame t; `answer` (with its </s>) gets the loss."""
+            answer: Sequence[int] | None, answer_w: Sequence[float] | None = None) -> None:
+  """Branch tokens for the query at frame t; `answer` (with its </s>) gets the loss.
+  `answer_w` (optional, one relative weight per answer token, > 0): token n's loss weight
+  is answer_w[n] / sum(answer_w), so a branch's weights still sum to 1; default equal
+  (1 / len(answer) each)."""
   pos = tp.hist_pos(t)
   def text(i):
     nonlocal pos
@@ -167,13 +170,20 @@ def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int
   for i in list(tp.branch_mid) + list(prompt):
     text(i)
   if answer:
-    w = 1.0 / len(answer)
+    if answer_w is None:
+      ws = [1.0 / len(answer)] * len(answer)
+    else:
+      if len(answer_w) != len(answer) or min(answer_w) <= 0:
+        raise ValueError(f'answer_w must hold one weight > 0 per answer token ({len(answer)}), '
+                         f'got {list(answer_w)}')
+      total = float(sum(answer_w))
+      ws = [float(x) / total for x in answer_w]
     # The token before each answer token predicts it.
     last = b.rows[-1]
-    b.rows[-1] = last[:9] + (int(answer[0]), w)
+    b.rows[-1] = last[:9] + (int(answer[0]), ws[0])
     for n, a in enumerate(answer):
       tgt = int(answer[n + 1]) if n + 1 < len(answer) else -1
-      b.add(int(a), SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos, tgt, w if tgt >= 0 else 0.0)
+      b.add(int(a), SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos, tgt, ws[n + 1] if tgt >= 0 else 0.0)
       pos += 1
 
 
@@ -198,24 +208,24 @@ def build_step(tp: Template, t: int, prompt: Sequence[int], answer: Sequence[int
   return b.finish(length)
 
 
-def pack_trajectory(tp: Template, branches: Sequence[tuple[int, Sequence[int], Sequence[int]]],
-                    length: int | None = None) -> TokenMeta:
+def pack_trajectory(tp: Template, branches: Sequence[tuple], length: int | None = None) -> TokenMeta:
   """One packed sequence: prefix, every history frame the branches need (once), then one
-  branch per (t, prompt_ids, answer_ids) with answer ids ending in </s>.
+  branch per (t, prompt_ids, answer_ids) with answer ids ending in </s>, or per
+  (t, prompt_ids, answer_ids, answer_weights) (relative per-token loss weights, `_branch`).
 
   History frames 0 .. max_t - 1 are laid out once, in order (see `build_step` for why
   frames before the window are needed)."""
   if not branches:
     raise ValueError('pack_trajectory needs at least one branch')
-  ts = [t for t, _, _ in branches]
+  ts = [br[0] for br in branches]
   if min(ts) < 0:
     raise ValueError(f'branch frames must be >= 0, got {ts}')
   b = _Builder(tp.pad_id)
   _prefix(b, tp)
   for k in range(max(ts)):
     _hist_frame(b, tp, k)
-  for q, (t, prompt, answer) in enumerate(branches):
-    _branch(b, tp, t, q, prompt, answer)
+  for q, (t, prompt, answer, *aw) in enumerate(branches):
+    _branch(b, tp, t, q, prompt, answer, aw[0] if aw else None)
   return b.finish(length)
 
 

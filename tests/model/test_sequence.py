@@ -143,3 +143,26 @@ def test_ablation_switches_change_the_template(setup):
   one = sequence.Template.build(tok, get_config('tiny', history_grid=1))
   four = sequence.Template.build(tok, get_config('tiny', history_grid=4))
   assert (one.nh, base.nh, four.nh) == (2, 5, 17)  # + the context token
+
+
+def test_answer_weights_reweight_token_losses(setup):
+  tok, cfg, params, tp, branches, frames, ids, msk = setup
+  t, p, a = branches[1]
+  rel = [1.0] * len(a)
+  rel[4] = rel[5] = 5.0
+  m = sequence.pack_trajectory(tp, [(t, p, a, rel)], LEN)
+  w = m.loss_w[m.target >= 0]
+  np.testing.assert_allclose(w.sum(), 1.0, rtol=1e-6)        # a branch still sums to 1
+  np.testing.assert_allclose(w, np.asarray(rel) / sum(rel), rtol=1e-6)
+  assert list(m.target[m.target >= 0]) == list(a)             # same targets, same order
+  plain = sequence.pack_trajectory(tp, [(t, p, a)], LEN)
+  np.testing.assert_allclose(sequence.pack_trajectory(tp, [(t, p, a, [2.0] * len(a))], LEN).loss_w, plain.loss_w)
+  # the loss is the weighted token cross-entropy
+  b = _batch(m, frames, ids, msk)
+  logits, _ = _fwd(params, cfg, b.meta, *model.encode_episode(params, cfg, frames, ids, msk))
+  logp = jax.nn.log_softmax(logits[0], -1)
+  sel = np.nonzero(m.target >= 0)[0]
+  want = -np.sum(w * np.asarray(logp)[sel, m.target[sel]])
+  np.testing.assert_allclose(float(_loss(params, cfg, b)[0]), want, rtol=1e-5)
+  with pytest.raises(ValueError, match='answer_w'):
+    sequence.pack_trajectory(tp, [(t, p, a, rel[:-1])], LEN)

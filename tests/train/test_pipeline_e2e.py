@@ -15,7 +15,7 @@ from navid_jax import data, model, tblog, train_state
 OVR = dict(sim=dict(max_steps=40),
            train=dict(total_steps=4, warmup_steps=1, eval_every=4, save_every=2, batch_size=2, lr=2e-3),
            run=dict(train_episodes=2, collect_batch=2, eval_episodes=2, log_every=1, pack_len=1536,
-                    reasoning_ratio=0.0, qa_ratio=0.0))
+                    reasoning_ratio=0.0, qa_ratio=0.0, agree_train_episodes=2))
 
 
 def _job(path, **train):
@@ -58,6 +58,9 @@ def test_collection_training_and_evaluation(runs):
   for r in (res_a, res_b):
     assert r['agree_queries'] > 0 and 0 <= r['agree'] <= 1 and 0 < r['agree_prior'] <= 1
   assert sc['eval/agree'] == [(4, pytest.approx(res_b['agree']))]
+  # and along the expert's path on training episodes (fit, apart from generalisation)
+  for r in (res_a, res_b):
+    assert r['agree_train_queries'] > 0 and 0 <= r['agree_train'] <= 1 and 0 < r['agree_train_prior'] <= 1
   assert len([f for f in os.listdir(a) if f.startswith('events.out.tfevents.')]) == 2
 
 
@@ -190,3 +193,34 @@ def test_overrides_of_one_section_are_checked_together():
     train_entry.parse(['--set', 'train=1'])
   with pytest.raises(ValueError, match="field 'lr' of TrainConfig is not a section"):
     train_entry.parse(['--set', 'train.lr.x=1'])
+
+
+def test_decision_weight_scales_the_choice_tokens_only(runs):
+  from navid_jax import actions, sequence
+  from navid_jax.tokenizer import Tokenizer
+  a = runs[0]
+  tok = Tokenizer.load(os.path.join(a, 'tokenizer.json'))
+  ds = data.Dataset(os.path.join(a, 'data'))
+
+  def batch(wd):
+    job = training.make_job('tiny', str(a), **dict(OVR, run=dict(OVR['run'], decision_weight=wd)))
+    tp = sequence.Template.build(tok, job.model)
+    return training.build_batch(job, tok, tp, ds, [0, 1], 3)[0].meta, job
+
+  plain, job = batch(1.0)
+  heavy, _ = batch(4.0)
+  np.testing.assert_array_equal(plain.target, heavy.target)  # same samples, same targets
+  choice_words = {' stop', ' move', ' turn', ' left', ' right'} | {f' {k * 25}' for k in (1, 2, 3)} | {
+      f' {k * 15}' for k in (1, 2, 3)}
+  for r in range(2):
+    for k in np.unique(heavy.branch[r][heavy.target[r] >= 0]):
+      sel = (heavy.branch[r] == k) & (heavy.target[r] >= 0)
+      w = heavy.loss_w[r][sel]
+      np.testing.assert_allclose(w.sum(), 1.0, rtol=1e-6)
+      np.testing.assert_allclose(plain.loss_w[r][sel], 1.0 / sel.sum(), rtol=1e-6)
+      is_choice = np.array([tok.decode([int(x)]) in choice_words for x in heavy.target[r][sel]])
+      assert 1 <= is_choice.sum() <= 3
+      np.testing.assert_allclose(w[is_choice], 4.0 * w[~is_choice][0], rtol=1e-6)
+      np.testing.assert_allclose(w[~is_choice], w[~is_choice][0], rtol=1e-6)
+  with pytest.raises(ValueError, match='decision_weight'):
+    training.RunConfig(decision_weight=0.0)
