@@ -196,7 +196,7 @@ def test_overrides_of_one_section_are_checked_together():
 
 
 def test_decision_weight_scales_the_choice_tokens_only(runs):
-  from navid_jax import actions, sequence
+  from navid_jax import sequence
   from navid_jax.tokenizer import Tokenizer
   a = runs[0]
   tok = Tokenizer.load(os.path.join(a, 'tokenizer.json'))
