@@ -15,11 +15,11 @@ from navid_jax import data, model, tblog, train_state
 OVR = dict(sim=dict(max_steps=40),
            train=dict(total_steps=4, warmup_steps=1, eval_every=4, save_every=2, batch_size=2, lr=2e-3),
            run=dict(train_episodes=2, collect_batch=2, eval_episodes=2, log_every=1, pack_len=1536,
-                    reasoning_ratio=0.0, qa_ratio=0.0, agree_train_episodes=2))
+                    reasoning_ratio=0.0, qa_ratio=0.0))
 
 
-def _job(path, **train):
-  ovr = dict(OVR, train=dict(OVR['train'], **train))
+def _job(path, run=None, **train):
+  ovr = dict(OVR, train=dict(OVR['train'], **train), run=dict(OVR['run'], **(run or {})))
   return training.make_job('tiny', str(path), **ovr)
 
 
@@ -35,7 +35,7 @@ def runs(tmp_path_factory):
   logs = []
   training.run(_job(a, total_steps=2), logs.append)
   res_a = training.run(_job(a), logs.append)
-  res_b = training.run(_job(b), logs.append)
+  res_b = training.run(_job(b, run=dict(agree_train_episodes=2)), logs.append)  # + agree_train
   return a, b, res_a, res_b, logs
 
 
@@ -59,8 +59,8 @@ def test_collection_training_and_evaluation(runs):
     assert r['agree_queries'] > 0 and 0 <= r['agree'] <= 1 and 0 < r['agree_prior'] <= 1
   assert sc['eval/agree'] == [(4, pytest.approx(res_b['agree']))]
   # and along the expert's path on training episodes (fit, apart from generalisation)
-  for r in (res_a, res_b):
-    assert r['agree_train_queries'] > 0 and 0 <= r['agree_train'] <= 1 and 0 < r['agree_train_prior'] <= 1
+  assert res_b['agree_train_queries'] > 0 and 0 <= res_b['agree_train'] <= 1 and 0 < res_b['agree_train_prior'] <= 1
+  assert 'agree_train' not in res_a and sc['eval/agree_train'] == [(4, pytest.approx(res_b['agree_train']))]
   assert len([f for f in os.listdir(a) if f.startswith('events.out.tfevents.')]) == 2
 
 
