@@ -185,8 +185,8 @@ def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_br
   branches and `length` tokens (answers longer than max_answer tokens are cut at the end,
   keeping </s>). A branch is (t, prompt, answer) or (t, prompt, answer, answer_weights)."""
   packs, cur = [], []
+  cut = lambda x: list(x) if len(x) <= max_answer else list(x[:max_answer - 1]) + [x[-1]]
   for t, p, a, *aw in branches:
-    cut = lambda x: list(x) if len(x) <= max_answer else list(x[:max_answer - 1]) + [x[-1]]
     br = (t, p, cut(a), *[cut(x) for x in aw])   # optional per-token weights cut alike
     trial = cur + [br]
     if cur and (len(trial) > max_branches or

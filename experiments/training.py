@@ -183,10 +183,12 @@ def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
 # ---- stage 3: batches ------------------------------------------------------------------
 
 def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
-                  step: int | None = None) -> tuple[list[int], list]:
+                  step: int | None = None, answers: list | None = None) -> tuple[list[int], list]:
   """Branches of one pack of a stored trajectory: a random window of up to max_branches
-  action branches, or (by ratio) an instruction-reasoning or a scene-QA pack; before
-  training step run.cotrain_start, action branches only (`step` None: no such gate)."""
+  action branches (answer ids and relative token weights from `answers`, the
+  `answer_table` of the run, computed here when None), or (by ratio) an
+  instruction-reasoning or a scene-QA pack; before training step run.cotrain_start, action
+  branches only (`step` None: no such gate)."""
   cfg, rc = job.model, job.run
   ins = tok.encode_instruction(traj['instruction'], cfg.max_instruction_len)
   last = int(traj['length']) - 1
@@ -201,31 +203,23 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   prompt = tp.nav_prompt(ins)
   qs = np.nonzero(traj['query'][:last + 1])[0]
   start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
-  qs = qs[start:start + rc.max_branches]
-  if rc.decision_weight != 1.0:
-    table = answer_weights(tok, cfg.actions, rc.decision_weight)
-    return ins, [(int(t), prompt, *table[int(traj['action'][t])]) for t in qs]
-  br = [(int(t), prompt, actions.answer_ids(tok, actions.action_from_index(int(traj['action'][t]), cfg.actions),
-                                            cfg.actions)) for t in qs]
-  return ins, br
+  answers = answer_table(tok, cfg.actions, rc.decision_weight) if answers is None else answers
+  labels = [int(traj['action'][t]) for t in qs[start:start + rc.max_branches]]
+  if any(not 0 <= a < len(answers) for a in labels):
+    raise ValueError(f'stored action labels {labels} outside 0..{len(answers) - 1}')
+  return ins, [(int(t), prompt, *answers[a]) for t, a in zip(qs[start:start + rc.max_branches], labels)]
 
 
-_ANSWER_WEIGHTS: dict = {}
-
-
-def answer_weights(tok, acfg, decision_weight: float) -> list[tuple[list[int], list[float]]]:
-  """Per action index: (answer ids, relative per-token loss weights), decision_weight on the
-  tokens where the candidate answers' trie branches (`actions.candidate_siblings`: the
-  tokens the agent's 'trie' score counts: stop/move/turn, left/right, the amount), 1 on the
-  tokens that the ones before them fix ('The next action is', 'cm', '.', </s>)."""
+def answer_table(tok, acfg, decision_weight: float = 1.0) -> list[tuple[list[int], list[float]]]:
+  """Per action index (`actions.all_actions` order): (answer ids, relative per-token loss
+  weights): decision_weight on the tokens where the candidate answers' trie branches
+  (`actions.candidate_siblings`: the tokens the agent's 'trie' score counts: stop/move/turn,
+  left/right, the amount), 1 on the tokens the ones before them fix ('The next action is',
+  'cm', '.', </s>). decision_weight 1: every answer token weighs the same."""
   ids, mask, _ = actions.candidate_batch(tok, acfg)
-  key = (ids.tobytes(), ids.shape, acfg, float(decision_weight))
-  if key not in _ANSWER_WEIGHTS:
-    choice = actions.candidate_siblings(ids, mask)[..., 1] >= 0       # [A, L]: a real alternative
-    _ANSWER_WEIGHTS[key] = [
-        ([int(x) for x in ids[a][mask[a]]], [decision_weight if c else 1.0 for c in choice[a][mask[a]]])
-        for a in range(ids.shape[0])]
-  return _ANSWER_WEIGHTS[key]
+  choice = actions.candidate_siblings(ids, mask)[..., 1] >= 0       # [A, L]: a real alternative
+  return [([int(x) for x in ids[a][mask[a]]], [decision_weight if c else 1.0 for c in choice[a][mask[a]]])
+          for a in range(ids.shape[0])]
 
 
 def frame_pad(job: Job, ds: data.Dataset) -> int:
@@ -244,10 +238,11 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, ids = [], [], []
+  answers = answer_table(tok, cfg.actions, job.run.decision_weight)  # once per batch
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
     traj = ds.trajectory(int(i))
-    ins, br = traj_branches(job, tok, tp, traj, rng, step)
+    ins, br = traj_branches(job, tok, tp, traj, rng, step, answers)
     packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
     metas.append(packs[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)

@@ -270,7 +270,7 @@ def _is_oom(e: BaseException) -> bool:
 
 
 def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state, counts, peak):
-  """Every bucket at `sb` rows per step. Returns (rows + [state], parts or None, oom): parts
+  """Every bucket at `sb` rows per step. Returns (rows, state, parts or None, oom): parts
   (bucket samples, step seconds, FLOPs, row) only when every bucket ran; oom when a bucket
   ran out of device memory (its row says so, and that the pass is retried at sb // 2)."""
   rows, parts = [], []
@@ -291,8 +291,8 @@ def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
       row = _error_row(base, e)
       if oom and sb > 1 and args.oom_halving:
         row['error'] = f'out of memory at {sb} rows per step; the pass runs again at {sb // 2}: ' + row['error']
-      return rows + [_emit(row), state], None, oom
-  return rows + [state], parts, False
+      return rows + [_emit(row)], state, None, oom
+  return rows, state, parts, False
 
 
 def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: float) -> list[Row]:
@@ -334,8 +334,8 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
   groups = [g for g in np.array_split(np.arange(nq), min(args.buckets, nq)) if len(g)]
   sb = args.sample_batch
   while True:  # out of memory: halve the per-sample rows and run every bucket again
-    prow, parts, oom = _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state, counts, peak)
-    state = prow.pop()
+    prow, state, parts, oom = _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
+                                               counts, peak)
     rows += prow
     if not (oom and sb > 1 and args.oom_halving):
       break
