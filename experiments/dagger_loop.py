@@ -104,6 +104,7 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
   ds = data.Dataset(os.path.join(job.run_dir, 'data'), job.model.actions)
   ds.cleanup()
   base_steps = job.train.total_steps
+  started = time.time()  # run.time_limit_s counts from here, over all rounds
   records = [done[r] for r in sorted(done)]
   for r in range(1, dc.rounds + 1):
     if r in done:
@@ -111,7 +112,10 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
     collect_round(job, dc, r, ds, log)
     rjob = dataclasses.replace(job, train=dataclasses.replace(
         job.train, total_steps=base_steps + r * dc.steps_per_round))
-    result = training.run(rjob, log)
+    result = training.run(rjob, log, started)
+    if 'stopped_at_step' in result:  # run.time_limit_s: round r resumes on the next call
+      log(f'round {r}: stopped by the time limit at step {result["stopped_at_step"]}')
+      return records
     ds.refresh()
     added = sum(rec['num_samples'] for rec in ds.shards if rec['id'].startswith(f'dagger{r}-'))
     rec = dict(round=r, beta=beta_of(dc, r), samples_added=added,

@@ -45,7 +45,11 @@ def main(argv: list[str]) -> None:
   enable_compile_cache()
   print(f'NaVid-JAX training: run dir {job.run_dir}', flush=True)
   result = training.run(job, log=lambda s: print(s, flush=True))
-  print('final evaluation:', json.dumps(result))
+  if 'stopped_at_step' in result:
+    print(f"stopped at step {result['stopped_at_step']} of {result['total_steps']} by run.time_limit_s; "
+          'run the same command again to resume')
+  else:
+    print('final evaluation:', json.dumps(result))
 
 
 if __name__ == '__main__':

@@ -52,6 +52,8 @@ class RunConfig:
   agree_train_episodes: int = 0  # with eval_agreement: also on the first N train episodes
                                  # (agree_train: does it fit its data, apart from generalising)
   decision_weight: float = 1.0   # relative loss weight of an action answer's decision tokens
+  time_limit_s: float = 0.0      # > 0: stop (checkpoint saved) once the job has run this long;
+                                 # started again on the run dir it resumes (GPU calls of <= 10 min)
                                  # (kind, direction, amount: where the answers' trie branches)
                                  # against its template tokens; each branch still sums to 1
 
@@ -63,6 +65,8 @@ class RunConfig:
       raise ValueError(f'RunConfig.agree_train_episodes={self.agree_train_episodes} must be >= 0')
     if not self.decision_weight > 0:
       raise ValueError(f'RunConfig.decision_weight={self.decision_weight} must be > 0')
+    if not self.time_limit_s >= 0:
+      raise ValueError(f'RunConfig.time_limit_s={self.time_limit_s} must be >= 0 (0 = no limit)')
     if self.cotrain_start < 0:
       raise ValueError(f'RunConfig.cotrain_start={self.cotrain_start} must be >= 0')
     if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
@@ -353,11 +357,13 @@ def plot_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
 
 # ---- the job ---------------------------------------------------------------------------
 
-def run(job: Job, log=print) -> dict:
-  """Stages 1-3; returns the final evaluation. Started again on the same run_dir, resumes."""
+def run(job: Job, log=print, started: float | None = None) -> dict:
+  """Stages 1-3; returns the final evaluation (or, stopped by run.time_limit_s counted from
+  `started`, default now, the step it stopped at). Started again on the same run_dir, resumes."""
   if job.run.mesh:  # several hosts: before the first jax computation
     from navid_jax import sharding
     sharding.initialize_distributed()
+  t_job = time.time() if started is None else started
   os.makedirs(job.run_dir, exist_ok=True)
   cfg, rc, tcfg = job.model, job.run, job.train
   log_path = os.path.join(job.run_dir, 'log.jsonl')
@@ -437,6 +443,14 @@ def run(job: Job, log=print) -> dict:
       train_state.save(ckpt, state, {'data_position': pos}, metrics=result)
     elif step % tcfg.save_every == 0:
       train_state.save(ckpt, state, {'data_position': pos})
+    if rc.time_limit_s and time.time() - t_job > rc.time_limit_s and step < tcfg.total_steps:
+      train_state.save(ckpt, state, {'data_position': pos}, force=True)
+      log(f'time limit: stopped after {time.time() - t_job:.0f} s at step {step} of {tcfg.total_steps} '
+          f'(checkpoint saved; run again on {job.run_dir} to resume)')
+      ckpt.close()
+      tb.close()
+      plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
+      return dict(stopped_at_step=step, total_steps=tcfg.total_steps)
   ckpt.close()
   tb.close()
   plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))

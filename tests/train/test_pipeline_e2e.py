@@ -30,10 +30,12 @@ def _losses(run_dir):
 
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
-  """Run A: 2 steps, then resumed to 4 (same directory). Run B: 4 steps straight."""
+  """Run A: stopped by its time limit after its first step, then resumed to 4 (same
+  directory). Run B: 4 steps straight."""
   a, b = tmp_path_factory.mktemp('run_a'), tmp_path_factory.mktemp('run_b')
   logs = []
-  training.run(_job(a, total_steps=2), logs.append)
+  stopped = training.run(_job(a, run=dict(time_limit_s=1e-6)), logs.append)
+  assert stopped == dict(stopped_at_step=1, total_steps=4)
   res_a = training.run(_job(a), logs.append)
   res_b = training.run(_job(b, run=dict(agree_train_episodes=2)), logs.append)  # + agree_train
   return a, b, res_a, res_b, logs
@@ -47,7 +49,8 @@ def test_collection_training_and_evaluation(runs):
   for r in (res_a, res_b):
     assert r['episodes'] == 2 and 0 <= r['sr'] <= 1 and np.isfinite(r['ne'])
   assert train_state.all_steps(a)[-1] == 4
-  assert any('resumed from step 2' in s for s in logs)
+  assert any('time limit: stopped' in s and 'at step 1 of 4' in s for s in logs)
+  assert any('resumed from step 1' in s for s in logs)
   # TensorBoard events beside log.jsonl (one file per run: A ran twice), same numbers.
   sc = tblog.read_scalars(str(b))
   assert [s for s, _ in sc['train/loss']] == [1, 2, 3, 4]
@@ -67,7 +70,7 @@ def test_collection_training_and_evaluation(runs):
 def test_resume_continues_like_an_uninterrupted_run(runs):
   a, b, *_ = runs
   la, lb = _losses(a), _losses(b)
-  for step in (3, 4):  # after the resume: same next losses
+  for step in (2, 3, 4):  # after the resume: same next losses
     np.testing.assert_allclose(la[step], lb[step], rtol=1e-5)
   tmpl = train_state.abstract_train_state(*[_job(a).model, _job(a).train])
   sa, _ = train_state.restore_latest(a, tmpl)
@@ -224,3 +227,8 @@ def test_decision_weight_scales_the_choice_tokens_only(runs):
       np.testing.assert_allclose(w[~is_choice], w[~is_choice][0], rtol=1e-6)
   with pytest.raises(ValueError, match='decision_weight'):
     training.RunConfig(decision_weight=0.0)
+
+
+def test_time_limit_must_not_be_negative():
+  with pytest.raises(ValueError, match='time_limit_s=-1'):
+    training.RunConfig(time_limit_s=-1.0)

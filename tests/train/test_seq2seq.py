@@ -134,9 +134,9 @@ def trained(tmp_path_factory):
   ds = _navid_run(src)
   a, b = tmp_path_factory.mktemp('s2s_a'), tmp_path_factory.mktemp('s2s_b')
   logs = []
-  job = lambda d, steps: train_seq2seq.parse(['--run-dir', str(d), '--data-from', str(src), '--set', *SETS,
-                                               f'train.total_steps={steps}', f'train.eval_every={steps}'])
-  res_a2 = train_seq2seq.run(job(a, 2), logs.append)
+  job = lambda d, steps, *more: train_seq2seq.parse(['--run-dir', str(d), '--data-from', str(src), '--set', *SETS,
+                                                      f'train.total_steps={steps}', f'train.eval_every={steps}', *more])
+  res_a2 = train_seq2seq.run(job(a, 4, 'run.time_limit_s=1e-6'), logs.append)  # stops after step 1
   res_a = train_seq2seq.run(job(a, 4), logs.append)
   res_b = train_seq2seq.run(job(b, 4), logs.append)
   return src, ds, a, b, res_a2, res_a, res_b, logs, job(b, 4)
@@ -151,7 +151,9 @@ def test_training_uses_oracle_data_and_resumes(trained):
   assert meta['trajectories'] == 4 and meta['kind'] == 'seq2seq-rgb'
   # 36 steps, inflections: the first step, the turn -> forward change, forward -> STOP (3 each).
   assert meta['inflection_coef'] == pytest.approx(33 / 12)
-  assert any('resumed from step 2' in s for s in logs)
+  assert res_a2 == dict(stopped_at_step=1, total_steps=4)
+  assert any('time limit: stopped' in s and 'at step 1 of 4' in s for s in logs)
+  assert any('resumed from step 1' in s for s in logs)
   assert train_state.all_steps(a)[-1] == 4 and train_state.all_steps(b)[-1] == 4
   tmpl = s2s.abstract_train_state(job.seq2seq, job.train)
   (sa, ea), (sb, eb) = train_state.restore_latest(a, tmpl), train_state.restore_latest(b, tmpl)
