@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from experiments import pipeline
-from navid_jax import actions, data, model, sequence, tblog, train_state
+from navid_jax import actions, data, model, sequence, tblog, train_state, vision_warmup
 from navid_jax import agent as agent_lib
 from navid_jax.config import NaVidConfig, get_config
 from navid_jax.tokenizer import Tokenizer, train_bpe
@@ -52,6 +52,10 @@ class RunConfig:
   agree_train_episodes: int = 0  # with eval_agreement: also on the first N train episodes
                                  # (agree_train: does it fit its data, apart from generalising)
   decision_weight: float = 1.0   # relative loss weight of an action answer's decision tokens
+  vision_warmup_steps: int = 0   # > 0: the ViT first learns the expert's action from frames
+                                 # (navid_jax.vision_warmup), before the first training step
+  vision_warmup_batch: int = 64
+  vision_warmup_lr: float = 1e-3
   time_limit_s: float = 0.0      # > 0: stop (checkpoint saved) once the job has run this long;
                                  # started again on the run dir it resumes (GPU calls of <= 10 min)
                                  # (kind, direction, amount: where the answers' trie branches)
@@ -61,6 +65,10 @@ class RunConfig:
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
       if getattr(self, name) < 1:
         raise ValueError(f'RunConfig.{name}={getattr(self, name)} must be >= 1')
+    if self.vision_warmup_steps < 0 or self.vision_warmup_batch < 1 or not self.vision_warmup_lr > 0:
+      raise ValueError(f'RunConfig.vision_warmup_steps={self.vision_warmup_steps} (>= 0), '
+                       f'vision_warmup_batch={self.vision_warmup_batch} (>= 1), '
+                       f'vision_warmup_lr={self.vision_warmup_lr} (> 0): one is out of range')
     if self.agree_train_episodes < 0:
       raise ValueError(f'RunConfig.agree_train_episodes={self.agree_train_episodes} must be >= 0')
     if not self.decision_weight > 0:
@@ -398,6 +406,15 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
     init = train_state.init_train_state if mesh is None else (
         lambda k, c, t: train_state.init_train_state_sharded(k, c, t, mesh))
     state, pos = init(jax.random.key(tcfg.seed), cfg, tcfg), None
+    if rc.vision_warmup_steps:  # fresh run only: a resumed one has its trained ViT
+      wcfg = vision_warmup.WarmupConfig(rc.vision_warmup_steps, rc.vision_warmup_batch, rc.vision_warmup_lr,
+                                        seed=tcfg.seed)
+      vp, wm = vision_warmup.warm_up(state.params['vision'], cfg.vision, ds, len(actions.all_actions(cfg.actions)),
+                                     wcfg, cfg.compute_dtype, log)
+      placed = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), vp, state.params['vision'])
+      state = state._replace(params={**state.params, 'vision': placed})
+      log('vision warm-up: ' + ' '.join(f'{k} {v:.3g}' if isinstance(v, float) else f'{k} {v}' for k, v in wm.items()))
+      jlog(dict(step=0, vision_warmup=wm))
   else:
     state, extra = restored
     pos = extra.get('data_position')
