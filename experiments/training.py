@@ -87,12 +87,11 @@ class RunConfig:
 RUN_PRESETS = {
     # The embedded default: about 5 minutes on a 2-core CPU.
     'tiny': RunConfig(train_episodes=16, collect_batch=16, eval_episodes=4, pack_len=1280, max_branches=3),
-    # One H100 in one ~9 min call: 2048 oracle episodes (820k sim frames, ~20 s at 40k/s),
-    # 1000 steps of 16 packs x 8 branches (~2.5 passes over the ~50k query samples). Per step
-    # ~18 TFLOP dense (LLM 16 x 2560 tokens x 6 x 25M params = 6 TFLOP, [T,T] attention 5,
-    # ViT + Q-Former ~3 GFLOP a frame x 16 x ~140 frames = 7): 0.12-0.18 s at 100-150
-    # TFLOP/s, about the host's packing time (~4 us a token, overlapped), so ~3-4 min of
-    # training; the rest is compiles (~3 min) and 2 evaluations of 128 episodes.
+    # One GPU: 2048 oracle episodes (71k query samples; ~50 s with its compile), then
+    # 2000 steps of 8 packs x 8 branches (~1.8 passes). Measured on an H100 (2026-12-14):
+    # 0.15 s a step (70k tokens/s), an evaluation of 128 episodes with the agreement
+    # rollouts ~170 s the first time (most of it compiles). A 10-minute GPU call fits ~1000
+    # steps and one evaluation: run.time_limit_s stops it cleanly, the next call resumes.
     # pack_len fits a 400-frame DAgger trajectory's history (7 + 399 x 5) plus a branch.
     'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=2560,
                        max_branches=8, log_every=50),

@@ -82,9 +82,11 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # lr 3e-3: at 1e-3 the tiny model is still at its length prior after 80 steps.
     'tiny': TrainConfig(lr=3e-3, warmup_steps=10, total_steps=150, end_lr_frac=0.1, weight_decay=0.0,
                         b2=0.99, batch_size=4, eval_every=75, save_every=75, keep=2),
-    # One H100, one call of ~9 min with collection and evaluation (experiments/training.py).
-    'small': TrainConfig(lr=1e-3, warmup_steps=100, total_steps=1000, batch_size=16,
-                         eval_every=500, save_every=250),
+    # One H100: 0.15 s a step (2026-12-14). Batch 16 needed 61 GB for the step (the ViT and
+    # Q-Former run over every row's frames, padded to the dataset's longest trajectory): over
+    # the 75% of an 80 GB card that XLA takes by default; it ran on a 141 GB H200.
+    'small': TrainConfig(lr=1e-3, warmup_steps=100, total_steps=2000, batch_size=8,
+                         eval_every=1000, save_every=500),
     'base': TrainConfig(lr=2e-4, warmup_steps=500, total_steps=20000, batch_size=32,
                         eval_every=2000, save_every=1000),
     # LLaMA-VID / NaVid fine-tuning recipe: lr 2e-5, 3% warm-up, no decay, frozen EVA-CLIP.
