@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 
 from experiments import enable_compile_cache, training
@@ -45,11 +44,7 @@ def main(argv: list[str]) -> None:
   enable_compile_cache()
   print(f'NaVid-JAX training: run dir {job.run_dir}', flush=True)
   result = training.run(job, log=lambda s: print(s, flush=True))
-  if 'stopped_at_step' in result:
-    print(f"stopped at step {result['stopped_at_step']} of {result['total_steps']} by run.time_limit_s; "
-          'run the same command again to resume')
-  else:
-    print('final evaluation:', json.dumps(result))
+  print(training.result_line(result))
 
 
 if __name__ == '__main__':

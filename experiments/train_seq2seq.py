@@ -206,12 +206,8 @@ def run(job: Job, log=print) -> dict:
     if recs:
       with open(log_path, 'a') as f:
         f.write(''.join(json.dumps(r) + '\n' for r in recs))
-    if rc.time_limit_s and time.time() - t_job > rc.time_limit_s and step < tcfg.total_steps:
-      train_state.save(ckpt, state, {'data_position': pos}, force=True)
-      log(f'time limit: stopped after {time.time() - t_job:.0f} s at step {step} of {tcfg.total_steps} '
-          f'(checkpoint saved; run again on {job.run_dir} to resume)')
-      ckpt.close()
-      return dict(stopped_at_step=step, total_steps=tcfg.total_steps)
+    if training.over_time(rc, t_job, step, tcfg.total_steps):
+      return training.stop_for_time(ckpt, state, pos, t_job, step, tcfg.total_steps, job.run_dir, log)
   ckpt.close()
   training.plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   return result or evaluate(state.params, step)
@@ -240,11 +236,7 @@ def main(argv: list[str]) -> None:
     result = run(job, log=lambda s: print(s, flush=True))
   except (FileNotFoundError, ValueError) as e:
     raise SystemExit(f'error: {e}') from None
-  if 'stopped_at_step' in result:
-    print(f"stopped at step {result['stopped_at_step']} of {result['total_steps']} by run.time_limit_s; "
-          'run the same command again to resume')
-  else:
-    print('final evaluation:', json.dumps(result))
+  print(training.result_line(result))
 
 
 if __name__ == '__main__':

@@ -52,23 +52,20 @@ class RunConfig:
   agree_train_episodes: int = 0  # with eval_agreement: also on the first N train episodes
                                  # (agree_train: does it fit its data, apart from generalising)
   decision_weight: float = 1.0   # relative loss weight of an action answer's decision tokens
+                                 # (kind, direction, amount: where the answers' trie branches)
+                                 # against its template tokens; each branch still sums to 1
   vision_warmup_steps: int = 0   # > 0: the ViT first learns the expert's action from frames
                                  # (navid_jax.vision_warmup), before the first training step
   vision_warmup_batch: int = 64
   vision_warmup_lr: float = 1e-3
   time_limit_s: float = 0.0      # > 0: stop (checkpoint saved) once the job has run this long;
                                  # started again on the run dir it resumes (GPU calls of <= 10 min)
-                                 # (kind, direction, amount: where the answers' trie branches)
-                                 # against its template tokens; each branch still sums to 1
 
   def __post_init__(self):
     for name in ('train_episodes', 'collect_batch', 'eval_episodes', 'pack_len', 'max_branches', 'log_every'):
       if getattr(self, name) < 1:
         raise ValueError(f'RunConfig.{name}={getattr(self, name)} must be >= 1')
-    if self.vision_warmup_steps < 0 or self.vision_warmup_batch < 1 or not self.vision_warmup_lr > 0:
-      raise ValueError(f'RunConfig.vision_warmup_steps={self.vision_warmup_steps} (>= 0), '
-                       f'vision_warmup_batch={self.vision_warmup_batch} (>= 1), '
-                       f'vision_warmup_lr={self.vision_warmup_lr} (> 0): one is out of range')
+    self.warmup_config()  # its checks name the bad vision_warmup_* value
     if self.agree_train_episodes < 0:
       raise ValueError(f'RunConfig.agree_train_episodes={self.agree_train_episodes} must be >= 0')
     if not self.decision_weight > 0:
@@ -82,6 +79,32 @@ class RunConfig:
                        f'{self.reasoning_ratio} + {self.qa_ratio}')
     if self.eval_split not in ep_lib.SPLITS:
       raise ValueError(f'eval_split {self.eval_split!r} unknown; expected one of {ep_lib.SPLITS}')
+
+  def warmup_config(self, seed: int = 0) -> vision_warmup.WarmupConfig:
+    return vision_warmup.WarmupConfig(self.vision_warmup_steps, self.vision_warmup_batch,
+                                      self.vision_warmup_lr, seed=seed)
+
+
+def over_time(rc: RunConfig, started: float, step: int, total: int) -> bool:
+  """run.time_limit_s is set, spent since `started`, and training is not yet done."""
+  return bool(rc.time_limit_s) and time.time() - started > rc.time_limit_s and step < total
+
+
+def stop_for_time(ckpt, state, pos, started: float, step: int, total: int, run_dir: str, log) -> dict:
+  """Save the state now and return what a run stopped by run.time_limit_s returns."""
+  train_state.save(ckpt, state, {'data_position': pos}, force=True)
+  log(f'time limit: stopped after {time.time() - started:.0f} s at step {step} of {total} '
+      f'(checkpoint saved; run again on {run_dir} to resume)')
+  ckpt.close()
+  return dict(stopped_at_step=step, total_steps=total)
+
+
+def result_line(result: dict) -> str:
+  """The entry points' last line: the final evaluation, or where the time limit stopped it."""
+  if 'stopped_at_step' in result:
+    return (f"stopped at step {result['stopped_at_step']} of {result['total_steps']} by run.time_limit_s; "
+            'run the same command again to resume')
+  return 'final evaluation: ' + json.dumps(result)
 
 
 RUN_PRESETS = {
@@ -406,10 +429,8 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
         lambda k, c, t: train_state.init_train_state_sharded(k, c, t, mesh))
     state, pos = init(jax.random.key(tcfg.seed), cfg, tcfg), None
     if rc.vision_warmup_steps:  # fresh run only: a resumed one has its trained ViT
-      wcfg = vision_warmup.WarmupConfig(rc.vision_warmup_steps, rc.vision_warmup_batch, rc.vision_warmup_lr,
-                                        seed=tcfg.seed)
       vp, wm = vision_warmup.warm_up(state.params['vision'], cfg.vision, ds, len(actions.all_actions(cfg.actions)),
-                                     wcfg, cfg.compute_dtype, log)
+                                     rc.warmup_config(tcfg.seed), cfg.compute_dtype, log)
       placed = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), vp, state.params['vision'])
       state = state._replace(params={**state.params, 'vision': placed})
       log('vision warm-up: ' + ' '.join(f'{k} {v:.3g}' if isinstance(v, float) else f'{k} {v}' for k, v in wm.items()))
@@ -459,14 +480,10 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
       train_state.save(ckpt, state, {'data_position': pos}, metrics=result)
     elif step % tcfg.save_every == 0:
       train_state.save(ckpt, state, {'data_position': pos})
-    if rc.time_limit_s and time.time() - t_job > rc.time_limit_s and step < tcfg.total_steps:
-      train_state.save(ckpt, state, {'data_position': pos}, force=True)
-      log(f'time limit: stopped after {time.time() - t_job:.0f} s at step {step} of {tcfg.total_steps} '
-          f'(checkpoint saved; run again on {job.run_dir} to resume)')
-      ckpt.close()
+    if over_time(rc, t_job, step, tcfg.total_steps):
       tb.close()
       plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
-      return dict(stopped_at_step=step, total_steps=tcfg.total_steps)
+      return stop_for_time(ckpt, state, pos, t_job, step, tcfg.total_steps, job.run_dir, log)
   ckpt.close()
   tb.close()
   plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
