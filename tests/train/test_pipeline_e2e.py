@@ -13,7 +13,10 @@ from experiments import train as train_entry
 from navid_jax import data, model, tblog, train_state
 
 OVR = dict(sim=dict(max_steps=40),
-           train=dict(total_steps=4, warmup_steps=1, eval_every=4, save_every=2, batch_size=2, lr=2e-3),
+           # constant lr after its 1 warm-up step: test_loss_falls_on_collected_data reuses this
+           # config's compiled train step (no compile of its own) for 12 steps
+           train=dict(total_steps=4, warmup_steps=1, end_lr_frac=1.0, eval_every=4, save_every=2, batch_size=2,
+                      lr=2e-3),
            run=dict(train_episodes=2, collect_batch=2, eval_episodes=2, log_every=1, pack_len=1536,
                     reasoning_ratio=0.0, qa_ratio=0.0))
 
@@ -88,15 +91,31 @@ def test_loss_falls_on_collected_data(runs):
   ds = data.Dataset(os.path.join(a, 'data'))
   batch, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0)
   state = train_state.init_train_state(jax.random.key(0), job.model, job.train)
-  step = train_state.jit_train_step(job.model, dataclasses.replace(job.train, total_steps=30, warmup_steps=1))
+  step = train_state.jit_train_step(job.model, job.train)   # the runs' step: compiled already
   losses = []
   for _ in range(12):
     state, m = step(state, batch)
     losses.append(float(m['loss']))
   assert losses[-1] < 0.7 * losses[0], losses
-  # On a real collected batch, the packed loss equals the mean of its per-step losses.
-  packed, _ = model.loss_fn(state.params, job.model, batch)
-  assert np.isfinite(float(packed))
+  # On a real collected trajectory, the packed loss (one sequence, every branch) equals the
+  # mean of the per-sample losses (one sequence per branch), with the trained parameters.
+  traj = ds.trajectory(0)
+  ins, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0), step=0)
+  assert len(br) >= 2, br
+  f_pad = batch.frames.shape[1]
+  frames = np.zeros((1, f_pad) + traj['frames'].shape[1:], np.uint8)
+  frames[0, :len(traj['frames'])] = traj['frames'][:f_pad]
+  iid = np.zeros((1, job.model.max_instruction_len), np.int32)
+  msk = np.zeros_like(iid, bool)
+  iid[0, :len(ins)], msk[0, :len(ins)] = ins, True
+  loss = jax.jit(lambda p, b: model.loss_fn(p, job.model, b)[0])
+  def one(branches):
+    (meta,) = pipeline.make_packs(branches, tp, job.run.pack_len, len(branches), job.model.max_answer_len * 4)
+    return float(loss(state.params, model.Batch(sequence.stack([meta]), frames, iid, msk)))
+  packed = one(br)
+  per_sample = [one([b]) for b in br]
+  np.testing.assert_allclose(packed, np.mean(per_sample), rtol=2e-5)
+  assert np.std(per_sample) > 1e-4   # the branches differ: the mean is not trivially equal
 
 
 def test_dagger_round_adds_expert_labelled_samples(runs):
