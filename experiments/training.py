@@ -111,13 +111,16 @@ RUN_PRESETS = {
     # The embedded default: about 5 minutes on a 2-core CPU.
     'tiny': RunConfig(train_episodes=16, collect_batch=16, eval_episodes=4, pack_len=1280, max_branches=3),
     # One GPU: 2048 oracle episodes (71k query samples; ~50 s with its compile), then
-    # 2000 steps of 8 packs x 8 branches (~1.8 passes). Measured on an H100 (2026-12-14):
-    # 0.15 s a step (70k tokens/s), an evaluation of 128 episodes with the agreement
-    # rollouts ~170 s the first time (most of it compiles). A 10-minute GPU call fits ~1000
-    # steps and one evaluation: run.time_limit_s stops it cleanly, the next call resumes.
-    # pack_len fits a 400-frame DAgger trajectory's history (7 + 399 x 5) plus a branch.
+    # 2000 steps of 8 packs x up to 24 branches (~5 passes). Measured on an H100
+    # (2026-12-14): a row is padded to pack_len whatever it holds, so 24 branches instead
+    # of 8 cost 0.167 s a step instead of 0.15 and carry about 3x the query samples
+    # (110k real tokens/s against 70k); an evaluation of 128 episodes with the agreement
+    # rollouts ~170 s the first time (most of it compiles). A 10-minute GPU call fits
+    # ~2500 steps: run.time_limit_s stops it cleanly, the next call resumes.
+    # pack_len fits a 400-frame DAgger trajectory's history (7 + 399 x 5) plus a branch;
+    # branches that do not fit a row are left for another draw (`make_packs`).
     'small': RunConfig(train_episodes=2048, collect_batch=256, eval_episodes=128, pack_len=2560,
-                       max_branches=8, log_every=50),
+                       max_branches=24, log_every=50),
     'base': RunConfig(train_episodes=8192, collect_batch=256, eval_episodes=256, pack_len=4096,
                       max_branches=8, log_every=50),
 }

@@ -82,7 +82,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # lr 3e-3: at 1e-3 the tiny model is still at its length prior after 80 steps.
     'tiny': TrainConfig(lr=3e-3, warmup_steps=10, total_steps=150, end_lr_frac=0.1, weight_decay=0.0,
                         b2=0.99, batch_size=4, eval_every=75, save_every=75, keep=2),
-    # One H100: 0.15 s a step (2026-12-14). Batch 16 needed 61 GB for the step (the ViT and
+    # One H100: 0.15 s a step with 8 branches a row, 0.167 s with 24 (the run preset's,
+    # 2026-12-14). Batch 16 needed 61 GB for the step (the ViT and
     # Q-Former run over every row's frames, padded to the dataset's longest trajectory): over
     # the 75% of an 80 GB card that XLA takes by default; it ran on a 141 GB H200.
     'small': TrainConfig(lr=1e-3, warmup_steps=100, total_steps=2000, batch_size=8,

@@ -148,13 +148,16 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
 
 def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
   a, *_ = runs
-  job = _job(tmp_path, lr=1.5e-3)  # another static config: the step is traced again, patched
+  job = _job(tmp_path)  # the runs' config: their compiled step, started from NaN parameters
   os.makedirs(tmp_path, exist_ok=True)
   import shutil
   shutil.copytree(os.path.join(a, 'data'), os.path.join(tmp_path, 'data'))
   shutil.copy(os.path.join(a, 'tokenizer.json'), os.path.join(tmp_path, 'tokenizer.json'))
-  real = model.loss_fn
-  monkeypatch.setattr(model, 'loss_fn', lambda p, c, b: (lambda l, m: (l * jnp.nan, m))(*real(p, c, b)))
+  real = train_state.init_train_state
+  def nan_init(*args):
+    st = real(*args)
+    return st._replace(params=jax.tree.map(lambda x: x * jnp.nan, st.params))
+  monkeypatch.setattr(train_state, 'init_train_state', nan_init)
   with pytest.raises(FloatingPointError, match='step 0'):
     training.run(job, log=lambda s: None)
   assert train_state.all_steps(tmp_path) == []
