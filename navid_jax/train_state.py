@@ -151,26 +151,35 @@ def config_from_dict(cls: type, d: dict, _path: str = '') -> Any:
 
 # --------------------------------------------------------------------- optimiser
 
-def lr_schedule(tcfg: TrainConfig) -> optax.Schedule:
+def lr_schedule(tcfg: TrainConfig, total_steps=None) -> optax.Schedule:
   """Linear warm-up 0 -> lr over warmup_steps, then cosine to lr * end_lr_frac at total_steps
-  (constant after). warmup_steps == total_steps: warm-up only."""
-  if tcfg.warmup_steps >= tcfg.total_steps:
-    return optax.linear_schedule(0.0, tcfg.lr, max(tcfg.warmup_steps, 1))
-  return optax.warmup_cosine_decay_schedule(
-      init_value=0.0, peak_value=tcfg.lr, warmup_steps=tcfg.warmup_steps,
-      decay_steps=tcfg.total_steps, end_value=tcfg.lr * tcfg.end_lr_frac)
+  (constant after). warmup_steps >= total_steps: warm-up only, then lr. `total_steps`
+  (default tcfg's) may be a traced scalar: the compiled train step takes it as an argument,
+  so a longer run (a DAgger round, a resumed run with more steps) reuses the compile."""
+  peak, end, warm = tcfg.lr, tcfg.lr * tcfg.end_lr_frac, tcfg.warmup_steps
+  total = tcfg.total_steps if total_steps is None else total_steps
+
+  def schedule(count):
+    count = jnp.asarray(count, jnp.float32)
+    decay = jnp.asarray(total, jnp.float32) - warm
+    warm_lr = peak * jnp.minimum(count, warm) / max(warm, 1)
+    frac = jnp.clip((count - warm) / jnp.maximum(decay, 1.0), 0.0, 1.0)
+    cos_lr = end + (peak - end) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+    return jnp.where(count < warm, warm_lr, jnp.where(decay > 0, cos_lr, peak))
+  return schedule
 
 
 def _frozen_keys(tcfg: TrainConfig, params: dict) -> tuple[str, ...]:
   return () if tcfg.train_vision else tuple(k for k in ('vision',) if k in params)
 
 
-def make_optimizer(tcfg: TrainConfig, params: dict) -> optax.GradientTransformation:
+def make_optimizer(tcfg: TrainConfig, params: dict, total_steps=None) -> optax.GradientTransformation:
   """Global-norm clipping then AdamW (decay on leaves with ndim >= 2 only); subtrees frozen
-  by the config get zero updates and no optimiser state. Clipping sees trainable grads only."""
+  by the config get zero updates and no optimiser state. Clipping sees trainable grads only.
+  total_steps: the schedule's end (default tcfg's; may be traced, see `lr_schedule`)."""
   inner = optax.chain(
       optax.clip_by_global_norm(tcfg.grad_clip) if tcfg.grad_clip > 0 else optax.identity(),
-      optax.adamw(lr_schedule(tcfg), b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay,
+      optax.adamw(lr_schedule(tcfg, total_steps), b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay,
                   mask=lambda p: jax.tree.map(lambda x: x.ndim >= 2, p)))
   frozen = _frozen_keys(tcfg, params)
   if not frozen:
@@ -215,33 +224,34 @@ def step_key(state: TrainState) -> jax.Array:
 
 
 def train_step(state: TrainState, batch: model.Batch, model_cfg: NaVidConfig,
-               tcfg: TrainConfig, grad_shardings: Any = None) -> tuple[TrainState, dict]:
+               tcfg: TrainConfig, grad_shardings: Any = None, total_steps=None) -> tuple[TrainState, dict]:
   """One AdamW update on `batch`. Jit with static_argnums=(2, 3), donate_argnums=(0,).
   `grad_shardings` (the params' shardings, on a mesh): gradients are reduce-scattered to
   them instead of all-reduced whole.
 
   metrics: loss, token_acc, branches (from model.loss_fn), grad_norm (trainable leaves,
   before clipping), lr (of this update), finite (bool). A non-finite loss or gradient
-  leaves the state unchanged (step not advanced); the loop must raise on finite=False."""
+  leaves the state unchanged (step not advanced); the loop must raise on finite=False.
+  total_steps: the schedule's end (default tcfg's; traced in `jit_train_step`)."""
   (loss, metrics), grads = jax.value_and_grad(model.loss_fn, has_aux=True)(
       state.params, model_cfg, batch)
   if grad_shardings is not None:
     grads = jax.lax.with_sharding_constraint(grads, grad_shardings)
-  return apply_gradients(state, loss, grads, metrics, tcfg, _frozen_keys(tcfg, state.params))
+  return apply_gradients(state, loss, grads, metrics, tcfg, _frozen_keys(tcfg, state.params), total_steps)
 
 
 def apply_gradients(state: TrainState, loss: jax.Array, grads: Any, metrics: dict, tcfg: TrainConfig,
-                    frozen: tuple[str, ...] = ()) -> tuple[TrainState, dict]:
+                    frozen: tuple[str, ...] = (), total_steps=None) -> tuple[TrainState, dict]:
   """The AdamW update of `make_optimizer` (shared by every model trained here): the state
   advanced one step, or unchanged if the loss or the gradient norm (over leaves not in
   `frozen`) is non-finite; metrics + grad_norm, lr, finite."""
   grad_norm = optax.tree.norm({k: v for k, v in grads.items() if k not in frozen})
   finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-  updates, opt_state = make_optimizer(tcfg, state.params).update(grads, state.opt_state, state.params)
+  updates, opt_state = make_optimizer(tcfg, state.params, total_steps).update(grads, state.opt_state, state.params)
   new = TrainState(state.step + 1, optax.apply_updates(state.params, updates), opt_state, state.rng)
   # cond, not a where per leaf: the same result, a fraction of the XLA compile time.
   new = jax.lax.cond(finite, lambda: new, lambda: state)
-  return new, dict(metrics, grad_norm=grad_norm, lr=lr_schedule(tcfg)(state.step), finite=finite)
+  return new, dict(metrics, grad_norm=grad_norm, lr=lr_schedule(tcfg, total_steps)(state.step), finite=finite)
 
 
 def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None,
@@ -249,18 +259,29 @@ def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding
   """`train_step` jitted for these configs, donating the state: f(state, batch).
   With `mesh`: state in and out sharded by `rules` (`state_shardings`), the batch split
   over every device (`sharding.shard_batch`), metrics replicated."""
+  total = jnp.int32(tcfg.total_steps)
+  key_cfg = step_config(tcfg)
   if mesh is None:
     f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
-    return lambda state, batch: f(state, batch, model_cfg, tcfg)
-  return _sharded_step(model_cfg, tcfg, mesh, rules)
+    return lambda state, batch: f(state, batch, model_cfg, key_cfg, None, total)
+  step = _sharded_step(model_cfg, key_cfg, mesh, rules)
+  return lambda state, batch: step(state, batch, total)
+
+
+def step_config(tcfg: TrainConfig) -> TrainConfig:
+  """tcfg with the fields the compiled step does not read set to fixed values (total_steps
+  is its traced argument; eval/save cadence, keep and seed belong to the loop), so runs
+  that differ only in them share one compile."""
+  return dataclasses.replace(tcfg, total_steps=max(tcfg.warmup_steps, 1), eval_every=1, save_every=1,
+                             keep=1, seed=0)
 
 
 @functools.lru_cache(maxsize=None)
 def _sharded_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh,
                   rules: sharding.ShardingRules):
   st = state_shardings(model_cfg, tcfg, mesh, rules)
-  return jax.jit(lambda state, batch: train_step(state, batch, model_cfg, tcfg, st.params),
-                 in_shardings=(st, sharding.batch_sharding(mesh)),
+  return jax.jit(lambda state, batch, total: train_step(state, batch, model_cfg, tcfg, st.params, total),
+                 in_shardings=(st, sharding.batch_sharding(mesh), sharding.replicated(mesh)),
                  out_shardings=(st, sharding.replicated(mesh)), donate_argnums=(0,))
 
 
