@@ -272,23 +272,30 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   """(batch of packed sequences as numpy arrays, real tokens in it), built on the host (the
   caller places it: `jax.device_put` or `sharding.shard_batch`); frames padded to f_pad
   (default the sim's step cap; `run` uses `frame_pad`)."""
-  cfg = job.model
-  f_pad = f_pad or job.sim.max_steps
-  metas, frames, ids = [], [], []
-  answers = answer_table(tok, cfg.actions, job.run.decision_weight)  # once per batch
+  answers = answer_table(tok, job.model.actions, job.run.decision_weight)  # once per batch
+  rows = []
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
     traj = ds.trajectory(int(i))
     ins, br = traj_branches(job, tok, tp, traj, rng, step, answers)
-    packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
-    metas.append(packs[0])
+    rows.append((traj, ins, br))
+  return rows_batch(job, tp, rows, f_pad)
+
+
+def rows_batch(job: Job, tp, rows, f_pad: int | None = None) -> tuple[model.Batch, int]:
+  """`build_batch` from (trajectory, instruction ids, branches) per row: each row's first
+  pack (`pipeline.make_packs`), its frames padded to f_pad, the instructions padded."""
+  cfg = job.model
+  f_pad = f_pad or job.sim.max_steps
+  metas, frames = [], []
+  for traj, _, br in rows:
+    metas.append(pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)
-    ids.append(ins)
-  iid = np.zeros((len(ids), cfg.max_instruction_len), np.int32)
+  iid = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
   msk = np.zeros_like(iid, bool)
-  for b, r in enumerate(ids):
+  for b, (_, r, _) in enumerate(rows):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
   meta = sequence.stack(metas)
   return model.Batch(meta, np.stack(frames), iid, msk), int(np.sum(meta.kind != sequence.PAD))

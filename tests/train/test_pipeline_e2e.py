@@ -1,5 +1,4 @@
 """End to end on the tiny preset: collection, training, checkpoint, resume, evaluation, DAgger."""
-import dataclasses
 import json
 import os
 
@@ -102,16 +101,10 @@ def test_loss_falls_on_collected_data(runs):
   traj = ds.trajectory(0)
   ins, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0), step=0)
   assert len(br) >= 2, br
-  f_pad = batch.frames.shape[1]
-  frames = np.zeros((1, f_pad) + traj['frames'].shape[1:], np.uint8)
-  frames[0, :len(traj['frames'])] = traj['frames'][:f_pad]
-  iid = np.zeros((1, job.model.max_instruction_len), np.int32)
-  msk = np.zeros_like(iid, bool)
-  iid[0, :len(ins)], msk[0, :len(ins)] = ins, True
   loss = jax.jit(lambda p, b: model.loss_fn(p, job.model, b)[0])
   def one(branches):
-    (meta,) = pipeline.make_packs(branches, tp, job.run.pack_len, len(branches), job.model.max_answer_len * 4)
-    return float(loss(state.params, model.Batch(sequence.stack([meta]), frames, iid, msk)))
+    b, _ = training.rows_batch(job, tp, [(traj, ins, branches)], batch.frames.shape[1])
+    return float(loss(state.params, b))
   packed = one(br)
   per_sample = [one([b]) for b in br]
   np.testing.assert_allclose(packed, np.mean(per_sample), rtol=2e-5)
