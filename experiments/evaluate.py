@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import evaluation, training
+from experiments import eval_report, evaluation, training
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -78,7 +78,7 @@ def main(argv: list[str]) -> int:
         f'step cap {scfg.max_steps} -> {out}', flush=True)
   results = evaluation.run_evaluation(policy, scfg, out, a.splits, a.episodes, a.seed, a.videos,
                                       a.batch_size, log=lambda s: print(s, flush=True), summaries=a.summaries)
-  print(evaluation.markdown_table(results))
+  print(eval_report.markdown_table(results))
   return 0
 
 

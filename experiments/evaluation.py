@@ -48,7 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import pipeline, training
+from experiments import eval_report, pipeline, training
+from experiments.eval_report import rkey
 from experiments import summaries as summaries_lib
 from navid_jax import actions, train_state
 from navid_jax import agent as agent_lib
@@ -66,11 +67,6 @@ BASELINES = ('random', 'forward', 'expert', 'seq2seq-rgb')
 TRAINED_BASELINES = ('seq2seq-rgb',)   # need their run directory (`load_seq2seq`)
 PRIMITIVE_NAMES = {sim_config.STOP: 'stop', sim_config.FORWARD: 'forward',
                    sim_config.LEFT: 'turn left', sim_config.RIGHT: 'turn right'}
-
-
-def rkey(r: float) -> str:
-  """Dict key of a success radius: 1.0 -> '1.0'."""
-  return f'{float(r):.1f}'
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -437,7 +433,8 @@ def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS,
     res = evaluate_split(policy, s, episodes, scfg, seed, batch_size, videos)
     results['splits'][s] = summarize(policy, res)
     records += res['records']
-    media[s] = write_media(policy, scfg, res, out_dir, videos)
+    media[s] = eval_report.write_media(scfg, res, out_dir, videos, lambda out, b: step_labels(policy, out, b),
+                                       RADII[0])
     a = results['splits'][s]['radius']
     if results['splits'][s]['sampler_failures']:
       log(f'warning: {results["splits"][s]["sampler_failures"]} {s} episodes were rejected by the env '
@@ -450,147 +447,5 @@ def run_evaluation(policy: Policy, scfg: SimConfig, out_dir: str, splits=SPLITS,
       log(f'{policy.name} {s} summaries: BLEU-4 {100 * sm["bleu4"]:.1f}, landmarks named '
           + ('n/a' if sm['landmark_share'] is None else f'{100 * sm["landmark_share"]:.1f}%')
           + f' of {sm["landmarks"]} ({sm["episodes"]} expert trajectories)')
-  write_results(out_dir, results, records, media)
+  eval_report.write_results(out_dir, results, records, media, RADII[0])
   return results
-
-
-# ---- outputs ---------------------------------------------------------------------------
-
-COLUMNS = (('TL', 'tl', 1), ('NE', 'ne', 1), ('OS', 'oracle_success', 100), ('SR', 'success', 100),
-           ('SPL', 'spl', 100), ('nDTW', 'ndtw', 100), ('SDTW', 'sdtw', 100))
-
-
-def markdown_table(results: dict) -> str:
-  """One markdown table: a row per split and radius (TL, NE in m; the rest in %)."""
-  head = '| split | radius (m) | episodes | ' + ' | '.join(c[0] for c in COLUMNS) + ' | valid actions (%) | s/step |'
-  lines = [f'# {results["policy"]} ({results["kind"]}), seed {results["seed"]}, step cap {results["max_steps"]}',
-           '', head, '|' + ' --- |' * (head.count('|') - 1)]
-  for s, summ in results['splits'].items():
-    for r, a in summ['radius'].items():
-      cells = [f'{a[k] * f:.2f}' if f == 1 else f'{a[k] * f:.1f}' for _, k, f in COLUMNS]
-      lines.append(f'| {s} | {r} | {a["episodes"]} | ' + ' | '.join(cells)
-                   + f' | {100 * summ["valid_action_share"]:.1f} | {summ["sec_per_episode_step"]:.2e} |')
-  lines += ['', 's/step: wall time of the compiled batched rollout / (step cap x episodes), '
-            'compile excluded; valid actions: share of agent answers that parse (greedy decoding; '
-            '100% by construction for candidate scoring and the baselines).']
-  lines += summaries_lib.markdown_section(results)
-  return '\n'.join(lines) + '\n'
-
-
-def _gif(frames_THW3: np.ndarray, instruction: str, labels: list[str], path: str) -> None:
-  """The agent's view upscaled (nearest) to >= 256 px, step and action above it, the
-  instruction below, one GIF frame per step (PIL default font)."""
-  import textwrap
-  from PIL import Image, ImageDraw, ImageFont  # pillow only where media are written
-  font = ImageFont.load_default()
-  h = frames_THW3.shape[1]
-  size = h * max(1, -(-256 // h))
-  lines = textwrap.wrap(instruction, width=max(20, size // 6))[:10]
-  top, bottom = 18, 12 * len(lines) + 8
-  imgs = []
-  for t, label in enumerate(labels):
-    canvas = Image.new('RGB', (size, top + size + bottom), (0, 0, 0))
-    canvas.paste(Image.fromarray(frames_THW3[t]).resize((size, size), Image.NEAREST), (0, top))
-    d = ImageDraw.Draw(canvas)
-    d.text((4, 3), f'{t:3d}: {label}', fill=(255, 230, 0), font=font)
-    for i, line in enumerate(lines):
-      d.text((4, top + size + 4 + 12 * i), line, fill=(255, 255, 255), font=font)
-    imgs.append(canvas)
-  _write_atomic(path, lambda tmp: imgs[0].save(tmp, format='GIF', save_all=True, append_images=imgs[1:],
-                                                duration=150, loop=0))
-
-
-def _map(scene, ep, rec: dict, scfg: SimConfig, path: str, px_per_m: float = 40.0) -> None:
-  """Top-down map (sim.scenes.topdown_image): reference path magenta, agent track cyan,
-  start green, goal red with the 1 m success circle."""
-  from PIL import Image, ImageDraw
-  from sim import scenes as scenes_lib
-  ref = np.concatenate([np.asarray(ep.start)[None, :2], np.asarray(ep.waypoints)[:int(ep.n_waypoints)]], 0)
-  img = Image.fromarray(scenes_lib.topdown_image(scene, scfg, px_per_m, tracks=[ref, np.asarray(rec['track'])]))
-  d = ImageDraw.Draw(img)
-  n = img.size[1]
-  to_px = lambda p: (float(p[0]) * px_per_m, n - float(p[1]) * px_per_m)
-  (sx, sy), (gx, gy) = to_px(ep.start), to_px(ep.goal)
-  d.ellipse([sx - 6, sy - 6, sx + 6, sy + 6], fill=(0, 220, 0))
-  d.ellipse([gx - 6, gy - 6, gx + 6, gy + 6], fill=(230, 0, 0))
-  r = RADII[0] * px_per_m
-  d.ellipse([gx - r, gy - r, gx + r, gy + r], outline=(230, 0, 0), width=1)
-  d.text((4, 4), 'start green, goal red, reference magenta, agent cyan', fill=(255, 255, 255))
-  _write_atomic(path, lambda tmp: img.save(tmp, format='PNG'))
-
-
-def write_media(policy: Policy, scfg: SimConfig, res: dict, out_dir: str, videos: int) -> list[dict]:
-  """GIF + map PNG of the first `videos` episodes of a split (they all lie in the first
-  batch) under out_dir/media; returns their entries for the report (relative paths)."""
-  if videos <= 0:
-    return []
-  os.makedirs(os.path.join(out_dir, 'media'), exist_ok=True)
-  _, w, out, keep = res['outs'][0]
-  entries = []
-  for b in range(min(videos, keep, res['frames'].shape[0])):
-    rec = res['records'][b]
-    stem = f'media/{rec["split"]}_{rec["index"]:05d}'
-    labels = step_labels(policy, out, b)
-    _gif(res['frames'][b][:len(labels)], rec['instruction'], labels, os.path.join(out_dir, stem + '.gif'))
-    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[b], tree)
-    _map(pick(w.scenes), pick(w.episodes), rec, scfg, os.path.join(out_dir, stem + '_map.png'))
-    entries.append(dict(episode_id=rec['episode_id'], gif=stem + '.gif', map=stem + '_map.png',
-                        instruction=rec['instruction'], metrics=rec['metrics'], steps=rec['steps']))
-  return entries
-
-
-def _html(results: dict, media: dict) -> str:
-  import html
-  esc = html.escape
-  rows = []
-  for s, summ in results['splits'].items():
-    for r, a in summ['radius'].items():
-      cells = ''.join(f'<td>{a[k] * f:.2f}</td>' if f == 1 else f'<td>{a[k] * f:.1f}</td>' for _, k, f in COLUMNS)
-      rows.append(f'<tr><td>{esc(s)}</td><td>{r}</td><td>{a["episodes"]}</td>{cells}'
-                  f'<td>{100 * summ["valid_action_share"]:.1f}</td><td>{summ["sec_per_episode_step"]:.2e}</td></tr>')
-  head = ''.join(f'<th>{c[0]}</th>' for c in COLUMNS)
-  parts = [f'<!doctype html><html><head><meta charset="utf-8"><title>NaVid-JAX evaluation: {esc(results["policy"])}'
-           '</title><style>body{font-family:sans-serif}td,th{border:1px solid #999;padding:2px 6px}'
-           'table{border-collapse:collapse}.ep{display:inline-block;vertical-align:top;width:560px;margin:8px}'
-           '</style></head><body>', f'<h1>{esc(results["policy"])} ({esc(results["kind"])})</h1>',
-           f'<p>seed {results["seed"]}, {results["episodes"]} episodes per split, step cap {results["max_steps"]}; '
-           f'source {esc(str(results["source"]))}. Files: <a href="results.json">results.json</a>, '
-           '<a href="results.md">results.md</a>, <a href="episodes.jsonl">episodes.jsonl</a>.</p>',
-           f'<table><tr><th>split</th><th>radius (m)</th><th>episodes</th>{head}<th>valid actions (%)</th>'
-           f'<th>s/step</th></tr>{"".join(rows)}</table>']
-  for s, entries in media.items():
-    if entries:
-      parts.append(f'<h2>{esc(s)}</h2>')
-    for e in entries:
-      m = e['metrics'][rkey(RADII[0])]
-      parts.append(f'<div class="ep"><b>{esc(e["episode_id"])}</b>: SR {m["success"]:.0f}, SPL {m["spl"]:.2f}, '
-                   f'NE {m["ne"]:.2f} m, {e["steps"]} steps<br><i>{esc(e["instruction"])}</i><br>'
-                   f'<img src="{e["gif"]}" width="256"> <img src="{e["map"]}" width="280"></div>')
-  parts += summaries_lib.html_section(results)
-  return '\n'.join(parts) + '\n</body></html>\n'
-
-
-def _write_atomic(path: str, write: Callable[[str], None]) -> None:
-  """write(tmp) then rename over path: a reader sees the old file or the whole new one."""
-  tmp = f'{path}.tmp-{os.getpid()}'
-  try:
-    write(tmp)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-
-
-def _write_text(path: str, text: str) -> None:
-  def write(tmp):
-    with open(tmp, 'w', encoding='utf-8') as f:
-      f.write(text)
-  _write_atomic(path, write)
-
-
-def write_results(out_dir: str, results: dict, records: list[dict], media: dict) -> None:
-  """results.json, results.md, episodes.jsonl and report.html under out_dir (each atomically)."""
-  _write_text(os.path.join(out_dir, 'results.json'), json.dumps(results, indent=1))
-  _write_text(os.path.join(out_dir, 'results.md'), markdown_table(results))
-  _write_text(os.path.join(out_dir, 'episodes.jsonl'), ''.join(json.dumps(r) + '\n' for r in records))
-  _write_text(os.path.join(out_dir, 'report.html'), _html(results, media))

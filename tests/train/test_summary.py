@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluate, evaluation, pipeline, summaries
+from experiments import eval_report, evaluate, evaluation, pipeline, summaries
 from navid_jax import agent as agent_lib
 from navid_jax import bleu, model, sequence
 from sim.config import get_sim_config
@@ -108,16 +108,16 @@ def _results():
 
 def test_report_sections(tmp_path):
   res = _results()
-  md = evaluation.markdown_table(res)
+  md = eval_report.markdown_table(res)
   assert '| val_seen | 1 | 12.34 | 2 | 50.0 | 0.0 |' in md
   assert 'generated: walk past the chair' in md
-  evaluation.write_results(str(tmp_path), res, [], {})
+  eval_report.write_results(str(tmp_path), res, [], {})
   html = open(tmp_path / 'report.html').read()
   assert 'Trajectory summaries' in html and '&lt;blue&gt; sofa' in html and 'BLEU-4 12.34' in html
   assert json.load(open(tmp_path / 'results.json'))['summaries']['val_seen']['landmark_share'] == 0.5
   assert sorted(os.listdir(tmp_path)) == ['episodes.jsonl', 'report.html', 'results.json', 'results.md']
   res['summaries'] = {}
-  assert 'Trajectory summaries' not in evaluation.markdown_table(res)
+  assert 'Trajectory summaries' not in eval_report.markdown_table(res)
 
 
 def test_summaries_need_a_navid_agent(tmp_path, capsys):
