@@ -23,6 +23,9 @@ LLM pass, and with candidate scoring all A answers too (one read of the LLM weig
 query step; the mask keeps frame t's own history tokens out of the query at t, and the
 ring's spare frame slot keeps frame t-C visible to it). The answer is chosen (candidate
 scoring, or greedy decoding + the regex parser), the queue filled, one primitive popped.
+Greedy decoding (temperature 0) also runs the candidates in that pass: where one of them
+is the greedy answer token by token, it is taken without any further pass
+(`AgentConfig.greedy_tree`); otherwise the answer is decoded one token at a time.
 """
 from __future__ import annotations
 
@@ -91,6 +94,14 @@ class AgentConfig:
   # go through the LLM once, not once per candidate (the same hidden states: the tails
   # attend to them as to their own; at navid_7b 100 -> 64 candidate tokens per query).
   share_answer_prefix: bool = True
+  # Greedy mode at temperature 0: the A candidate answers go through the LLM with the
+  # suffix (as in candidate mode), and where the greedy token at every position of one of
+  # them is that candidate's own token, that candidate *is* the greedy answer (the logits at
+  # a position depend only on the tokens before it), so no token-by-token pass is needed.
+  # Rows whose greedy answer leaves the candidate tree are decoded token by token after it,
+  # from the suffix, as without this. Exact either way; one LLM pass per query when the
+  # model answers an action sentence (a trained model nearly always does).
+  greedy_tree: bool = True
 
   def __post_init__(self):
     if self.suffix_instruction_len < 0:
@@ -294,7 +305,8 @@ class Agent:
     pos_last = jnp.take_along_axis(meta.pos, state.sfx_last[:, None], axis=1)[:, 0]
     hm, hemb, ring = hist
     parts = [(hm, hemb, ring), (meta, emb, sidx)]
-    if self.acfg.decode == 'candidates':
+    tree = self.acfg.decode == 'greedy' and self.acfg.greedy_tree and self.acfg.temperature == 0
+    if self.acfg.decode == 'candidates' or tree:
       parts.append(self._candidate_tokens(params, t, pos_last, need))
     cat = lambda *xs: jnp.concatenate(xs, axis=1)
     fields = ('kind', 'frame', 'branch', 'cand', 'pos')
@@ -312,13 +324,53 @@ class Agent:
       action, scores = self._choose(params, hidden[:, self.nh + self.Ls:], logits, key)
       answer = jnp.full((b, self.La), self.tp.pad_id, jnp.int32)
       invalid = jnp.zeros((b,), bool)
+      return cache, slots, action, logits, answer, invalid, scores
+    free = lambda rows, cache, slots: self._free_text(params, cache, slots, logits, t, pos_last, rows, key)
+    if tree:
+      aligned = self._aligned(params, hidden[:, self.nh + self.Ls:], logits)
+      hit_BA = self._greedy_hits(aligned)
+      hit = need & hit_BA.any(-1)
+      a_hit = jnp.where(hit, jnp.argmax(hit_BA, -1), -1).astype(jnp.int32)
+      cand_ans = jnp.full((b, self.La), self.tp.pad_id, jnp.int32).at[:, :self.Lc].set(
+          jnp.where(hit[:, None], self.cand_ids[jnp.maximum(a_hit, 0)], self.tp.pad_id))
+      miss = need & ~hit
+
+      def fallback():
+        # The candidates' slots are cleared for the rows decoded token by token.
+        ans = (jnp.arange(self.S) >= self.ans0) & miss[:, None]
+        sl = slots._replace(kind=jnp.where(ans, PAD, slots.kind))
+        answer, action, c, sl = free(miss, cache, sl)
+        return (jnp.where(hit[:, None], cand_ans, answer), jnp.where(hit, a_hit, action), c, sl)
+
+      answer, action, cache, slots = jax.lax.cond(
+          self._tree_fallback(miss), fallback, lambda: (cand_ans, a_hit, cache, slots))
     else:
-      answer, cache, slots = self._greedy(params, cache, slots, logits, t, pos_last, need, key)
-      action = jax.pure_callback(self._parse_host, jax.ShapeDtypeStruct((b,), jnp.int32), answer)
-      invalid = need & (action < 0)
-      action = jnp.where(invalid, 0, action)
-      scores = jnp.zeros((b, self.A), jnp.float32)
+      answer, action, cache, slots = free(need, cache, slots)
+    invalid = need & (action < 0)
+    action = jnp.where(invalid, 0, action)
+    scores = jnp.zeros((b, self.A), jnp.float32)
     return cache, slots, action, logits, answer, invalid, scores
+
+  def _tree_fallback(self, miss_B):
+    """Whether any row's greedy answer left the candidate tree (the token-by-token pass
+    runs then). A method so that `bench agent` can time the in-tree path alone."""
+    return jnp.any(miss_B)
+
+  def _free_text(self, params, cache, slots, logits_last, t, pos_last, rows, key):
+    """Token-by-token decoding for `rows`, then the regex parser on the host:
+    (answer i32[B,La], action i32[B] (-1: did not parse), cache, slots)."""
+    b = t.shape[0]
+    answer, cache, slots = self._greedy(params, cache, slots, logits_last, t, pos_last, rows, key)
+    action = jax.pure_callback(self._parse_host, jax.ShapeDtypeStruct((b,), jnp.int32), answer)
+    return answer, action, cache, slots
+
+  def _greedy_hits(self, aligned_BALV):
+    """bool[B,A]: at every real token of candidate a, the greedy pick (argmax over the
+    tokenizer's ids, as `_greedy`) is a's own token."""
+    v = aligned_BALV.shape[-1]
+    lg = jnp.where(jnp.arange(v) < self.tok.vocab_size, aligned_BALV, -jnp.inf)
+    ok = (jnp.argmax(lg, -1) == self.cand_ids) | ~self.cand_mask
+    return ok.all(-1)
 
   def _candidate_tokens(self, params, t, pos_last, need):
     """(meta, embeddings, slots) after the suffix, [B, Lp + A*Lt]: the Lp shared leading
@@ -337,9 +389,9 @@ class Agent:
     emb = llm.embed(params['llm'], fill(ids[None]), self.cfg.compute_dtype)
     return meta, emb, fill(self.ans0 + jnp.arange(n)[None])
 
-  def _choose(self, params, hidden_cand, logits_last, key):
-    """Score the A candidates (`AgentConfig.score`) and pick one: (action i32[B], scores
-    f32[B,A]). hidden_cand [B, Lp + A*Lt, D] as `_candidate_tokens` lays them out."""
+  def _aligned(self, params, hidden_cand, logits_last):
+    """f32[B,A,Lc,V]: [b, a, j] are the logits for token j of candidate a (from the position
+    before it). hidden_cand [B, Lp + A*Lt, D] as `_candidate_tokens` lays them out."""
     b, a, lp, lt = hidden_cand.shape[0], self.A, self.Lp, self.Lt
     lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand)
     v = lg.shape[-1]
@@ -347,7 +399,12 @@ class Agent:
     # token for j = 0, the shared tokens for j <= Lp, the candidate's own tail after that.
     head = jnp.concatenate([logits_last[:, None], lg[:, :lp]], axis=1)             # [B, Lp+1, V]
     tail = lg[:, lp:].reshape(b, a, lt, v)[:, :, :-1]                               # [B, A, Lt-1, V]
-    aligned = jnp.concatenate([jnp.broadcast_to(head[:, None], (b, a, lp + 1, v)), tail], axis=2)
+    return jnp.concatenate([jnp.broadcast_to(head[:, None], (b, a, lp + 1, v)), tail], axis=2)
+
+  def _choose(self, params, hidden_cand, logits_last, key):
+    """Score the A candidates (`AgentConfig.score`) and pick one: (action i32[B], scores
+    f32[B,A])."""
+    aligned = self._aligned(params, hidden_cand, logits_last)
     scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask, self.acfg.score, self.cand_sib)
     if self.acfg.temperature > 0:
       action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)

@@ -12,6 +12,13 @@ weights made on device), B = 1, at each history length h of `--hist`:
                   ring, the suffix over the cached prefix, La greedy tokens with the KV
                   cache, then the regex parser through `jax.pure_callback` (timed as is:
                   that host round trip is part of the real cost)
+                  (`AgentConfig.greedy_tree`: the candidates ride along in the suffix's
+                  pass; random weights never answer one of them, so this row always
+                  pays the token-by-token fallback after that pass)
+  (a') greedy_in_tree  the same compiled step with the fallback switched off: the cost of
+                  greedy decoding when the model's answer is an action sentence, which a
+                  trained model's nearly always is (its answers are then exactly
+                  greedy's; with random weights only its time means anything)
   (b) candidates  ours: as (a), but all A answer sentences scored in one batched pass
   (c) baseline    NaVid-style: all h + 1 frames through ViT + Q-Former + pooling, the whole
                   `build_step` sequence prefilled from scratch, then the same greedy decode
@@ -88,6 +95,13 @@ class Recorder(list):
       json.dump(self.result(), fh, indent=1, default=str)
 
 
+class _InTreeAgent(agent_lib.Agent):
+  """Times greedy decoding's in-tree path: the token-by-token fallback never runs."""
+
+  def _tree_fallback(self, miss_B):
+    return jnp.zeros((), bool)
+
+
 class _Bench:
   """One preset's model, tokenizer and agents, with donated act() calls."""
 
@@ -100,9 +114,10 @@ class _Bench:
     self.ins = self.tok.encode_instruction(BENCH_INSTRUCTION, cfg.max_instruction_len)
     if suffix_instruction_len < 0:  # fit the benchmark instruction, rounded up to 16 tokens
       suffix_instruction_len = min(cfg.max_instruction_len, -(-len(self.ins) // 16) * 16)
-    self.agents = {d: agent_lib.Agent(cfg, self.tok, agent_lib.AgentConfig(
-        decode=d, max_steps=max_steps, suffix_instruction_len=suffix_instruction_len))
-                   for d in ('candidates', 'greedy')}
+    acfg = lambda d: agent_lib.AgentConfig(decode=d, max_steps=max_steps,
+                                           suffix_instruction_len=suffix_instruction_len)
+    self.agents = {d: agent_lib.Agent(cfg, self.tok, acfg(d)) for d in ('candidates', 'greedy')}
+    self.agents['greedy_in_tree'] = _InTreeAgent(cfg, self.tok, acfg('greedy'))
     self.step = {d: jax.jit(a.act_fn, donate_argnums=1) for d, a in self.agents.items()}
     s = cfg.vision.image_size
     self.frames = random_frames(seed + 7, (4, 1, s, s, 3))
@@ -149,6 +164,8 @@ class _Bench:
     if not bool(np.all(np.asarray(info.queried))):
       raise RuntimeError(f'timed step at t={h} did not query every episode: {np.asarray(info.queried)}')
     del box
+    if decode != 'candidates':  # did the model's greedy answer parse (be a candidate)?
+      res['answer_valid'] = float(np.mean(~np.asarray(info.invalid)))
     return res
 
 
@@ -261,8 +278,11 @@ def step_costs(bench: _Bench, peak_flops: float, bandwidth: float) -> dict[str, 
   # The query is one LLM pass over [history append, suffix, (Lp shared + A*Lt candidate
   # tokens)]; greedy then
   # runs at most La - 1 one-token decode passes (none on the last token picked).
-  modes = (('greedy', ag.La, ag.nh + ag.Ls + ag.La - 1, ag.La),
-           ('candidates', 1, ag.nh + ag.Ls + ag.Lp + ag.A * ag.Lt, 1 + ag.Lp + ag.A * ag.Lt))
+  # With greedy_tree the candidates are in the first pass too; (a') stops there.
+  cand = ag.Lp + ag.A * ag.Lt
+  modes = (('greedy', ag.La, ag.nh + ag.Ls + cand + ag.La - 1, 1 + cand + ag.La - 1),
+           ('greedy_in_tree', 1, ag.nh + ag.Ls + cand, 1 + cand),
+           ('candidates', 1, ag.nh + ag.Ls + cand, 1 + cand))
   for mode, passes, tokens, logit_tokens in modes:
     flops = 2 * body * tokens + 2 * head * logit_tokens + vis_flops
     out[mode] = dict(llm_passes=passes, llm_tokens=tokens, flops=float(flops),
@@ -292,7 +312,7 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
       'ours': step_costs(bench, args.peak_flops, args.bandwidth)}
   floor = rows.header['floor']
   base = dict(section='latency', preset=args.preset, batch=1, dtype=cfg.dtype)
-  ours = [m for m in ('greedy', 'candidates') if m in args.modes]
+  ours = [m for m in ('greedy', 'greedy_in_tree', 'candidates') if m in args.modes]
   state = bench.reset(1) if ours else None
   done = 0
   for h in hist:
@@ -372,7 +392,7 @@ def throughput_section(args, rows: Recorder) -> None:
 
 
 COLS = ('section', 'preset', 'mode', 'hist', 'batch', 'llm_tokens', 'ms_median', 'ms_min', 'steps_per_s',
-        'floor_ratio', 'error')
+        'floor_ratio', 'answer_valid', 'error')
 
 
 def _cell(v: Any) -> str:
@@ -407,10 +427,10 @@ def summary(rows: list[Row], floor: dict | None) -> dict[str, float]:
   get = lambda m, h: ms.get((m, h))
   for (m, h), v in sorted(ms.items()):
     out[f'{m}_ms_at_{h}'] = v
-  for m in ('ours_candidates', 'ours_greedy', 'baseline_greedy'):
+  for m in ('ours_candidates', 'ours_greedy', 'ours_greedy_in_tree', 'baseline_greedy'):
     if lo != hi and get(m, lo) and get(m, hi):
       out[f'{m}_growth_{lo}_to_{hi}'] = get(m, hi) / get(m, lo)
-  for m in ('ours_candidates', 'ours_greedy'):
+  for m in ('ours_candidates', 'ours_greedy', 'ours_greedy_in_tree'):
     if get(m, hi) and get('baseline_greedy', hi):
       out[f'speedup_{m}_vs_baseline_at_{hi}'] = get('baseline_greedy', hi) / get(m, hi)
   if floor and get('ours_candidates', hi):
@@ -439,8 +459,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   help='weight dtype of the latency preset (default: its compute dtype)')
   ap.add_argument('--hist', type=int, nargs='*', default=[10, 100, 300],
                   help='history lengths in frames (empty: skip the latency section)')
-  ap.add_argument('--modes', nargs='+', default=['greedy', 'candidates', 'baseline'],
-                  choices=['greedy', 'candidates', 'baseline'])
+  ap.add_argument('--modes', nargs='+', default=['greedy', 'greedy_in_tree', 'candidates', 'baseline'],
+                  choices=['greedy', 'greedy_in_tree', 'candidates', 'baseline'])
   ap.add_argument('--throughput-preset', default='small' if on_gpu else 'tiny',
                   help='preset of the steps/s rows (default: small on a GPU, tiny elsewhere)')
   ap.add_argument('--throughput-dtype', default='bfloat16' if on_gpu else None,

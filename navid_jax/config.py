@@ -25,8 +25,14 @@ class VisionConfig:
   heads: int = 16
   mlp_dim: int = 6144
   norm_eps: float = 1e-6
+  # Blocks per iteration of the compiled loop over blocks (`nn.scan`'s unroll): 1 compiles
+  # one block and loops; `depth` unrolls the tower (longer compile, no per-block loop
+  # overhead: what a batch-1 agent step on a GPU wants). Same parameters and results.
+  scan_unroll: int = 1
 
   def __post_init__(self):
+    if self.scan_unroll < 1:
+      raise ValueError(f'vision scan_unroll={self.scan_unroll} must be >= 1 (1 = a loop over blocks)')
     if self.image_size % self.patch_size:
       raise ValueError(f'image_size {self.image_size} must be a multiple of patch_size {self.patch_size}')
     if self.width % self.heads:

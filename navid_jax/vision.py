@@ -115,7 +115,7 @@ class VisionTransformer(nn.Module):
     cfg = self.cfg
     x_BTD = _Embeddings(cfg, self.dtype, name='embeddings')(pixels_BHWC)
     blocks = nn.scan(_Block, variable_axes={'params': 0}, split_rngs={'params': True},
-                     length=cfg.depth)
+                     length=cfg.depth, unroll=min(cfg.scan_unroll, cfg.depth))
     x_BTD, _ = blocks(cfg, self.dtype, name='layers')(x_BTD)
     ln = LayerNorm(cfg.norm_eps, self.dtype, name='post_layernorm')
     y_BTD = ln(x_BTD)  # always called so that init creates its parameters

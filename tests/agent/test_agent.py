@@ -224,3 +224,75 @@ def test_decode_stops_at_eos_and_skips_the_last_forward():
                                                  jax.random.key(0)))()
   np.testing.assert_array_equal(toks, [[3, 3, 3, 3], [pad] * 4])
   assert int(calls) == 3
+
+
+def _bigram_params(params, cfg, chain):
+  """Params whose LLM is a bigram model: attention and MLP outputs zeroed, so the hidden
+  state at a position is the normed embedding of its token, and the head maps token
+  chain[i] to chain[i + 1] (every other token's logits stay near 0)."""
+  p = jax.tree_util.tree_map(lambda x: x, params)
+  lp = dict(p['llm'])
+  for i in range(cfg.llm.depth):
+    layer = jax.tree_util.tree_map(lambda x: x, lp[f'layers_{i}'])
+    layer['self_attn']['o_proj']['kernel'] = jnp.zeros_like(layer['self_attn']['o_proj']['kernel'])
+    layer['mlp']['down_proj']['kernel'] = jnp.zeros_like(layer['mlp']['down_proj']['kernel'])
+    lp[f'layers_{i}'] = layer
+  emb = np.asarray(lp['embed_tokens']['embedding'])
+  head = np.zeros(np.shape(lp['lm_head']['kernel']), np.float32)
+  for x, y in zip(chain[:-1], chain[1:]):
+    head[:, y] += 20.0 * emb[x] / np.linalg.norm(emb[x])
+  lp['lm_head'] = {'kernel': jnp.asarray(head)}
+  p['llm'] = lp
+  return p
+
+
+def test_greedy_tree_equals_token_by_token_greedy(setup):
+  """AgentConfig.greedy_tree: the answer is exactly the token-by-token greedy answer, both
+  where greedy leaves the candidate tree (random weights: the fallback decodes it) and
+  where it is a candidate (a bigram model that says one action sentence: no extra pass)."""
+  tok, cfg, params, ag, instr, frames, forced = setup
+  acfg = lambda tree: agent_lib.AgentConfig(decode='greedy', max_steps=60, greedy_tree=tree)
+  tree, plain = agent_lib.Agent(cfg, tok, acfg(True)), agent_lib.Agent(cfg, tok, acfg(False))
+
+  def answers(ag_, p, rows, steps):
+    st = ag_.reset(p, [instr[b] for b in rows])
+    out = []
+    for t in range(steps):
+      st, prim, info = ag_.act(p, st, frames[rows, t], jax.random.key(t), jnp.asarray(forced[t, rows]))
+      out.append(jax.device_get((info.answer, info.action, info.invalid, prim)))
+    return st, out
+
+  # Random weights: the greedy answer is free text, not a candidate.
+  _, a = answers(tree, params, [0, 1], 3)
+  _, b = answers(plain, params, [0, 1], 3)
+  for x, y in zip(a, b):
+    for u, w in zip(x, y):
+      np.testing.assert_array_equal(u, w)
+  # A model whose greedy answer is a candidate sentence.
+  st = tree.reset(params, [instr[0]])
+  last = int(np.asarray(st.sfx.ids)[0, int(st.sfx_last[0])])
+  ids, mask = np.asarray(tree.cand_ids), np.asarray(tree.cand_mask)
+  pick = next(i for i in range(tree.A) if len(set(ids[i][mask[i]]) | {last}) == mask[i].sum() + 1)
+  chain = [last] + [int(x) for x in ids[pick][mask[pick]]]
+  bigram = _bigram_params(params, cfg, chain)
+  _, a = answers(tree, bigram, [0, 1], 2)
+  _, b = answers(plain, bigram, [0, 1], 2)
+  for x, y in zip(a, b):
+    for u, w in zip(x, y):
+      np.testing.assert_array_equal(u, w)
+  # The in-tree path alone gives it (the token-by-token pass switched off), and on random
+  # weights it alone would not (so the fallback is what decoded those).
+  class NoFallback(agent_lib.Agent):
+    def _tree_fallback(self, miss_B):
+      return jnp.zeros((), bool)
+
+  only_tree = NoFallback(cfg, tok, acfg(True))
+  _, c = answers(only_tree, bigram, [0, 1], 2)
+  for x, y in zip(a, c):
+    for u, w in zip(x, y):
+      np.testing.assert_array_equal(u, w)
+  _, c = answers(only_tree, params, [0, 1], 1)
+  assert c[0][2].all()  # random weights: no candidate is the greedy answer
+  answer, action, invalid, _ = a[0]
+  np.testing.assert_array_equal(answer[:, :mask[pick].sum()], np.broadcast_to(ids[pick][mask[pick]], (2, mask[pick].sum())))
+  assert list(action) == [pick, pick] and not invalid.any()

@@ -29,7 +29,11 @@ def test_every_configuration_timed(result):
   rows = saved['rows']
   assert not [r for r in rows if 'error' in r], [r['error'] for r in rows if 'error' in r]
   lat = {(r['mode'], r['hist']) for r in rows if r['section'] == 'latency'}
-  assert lat == {('ours_greedy', 3), ('ours_candidates', 3), ('baseline_greedy', 3)}
+  assert lat == {('ours_greedy', 3), ('ours_greedy_in_tree', 3), ('ours_candidates', 3), ('baseline_greedy', 3)}
+  # Random weights: greedy's answer is free text (the fallback decoded it), and the
+  # in-tree row, with the fallback off, has no valid answer.
+  valid = {r['mode']: r['answer_valid'] for r in rows if 'answer_valid' in r}
+  assert set(valid) == {'ours_greedy', 'ours_greedy_in_tree'} and valid['ours_greedy_in_tree'] == 0
   thr = {(r['mode'], r['batch']) for r in rows if r['section'] == 'throughput'}
   assert thr == {('scan', 1), ('query', 1)}
   assert all(r['ms_median'] > 0 for r in rows)
@@ -54,6 +58,8 @@ def test_cache_and_floor_recorded(result):
   assert f['floor_ms'] == pytest.approx(f['param_bytes'] / 3.0e12 * 1e3)
   assert f['ours']['candidates']['llm_passes'] == 1  # append + suffix + candidates in one pass
   assert f['ours']['greedy']['llm_passes'] == c['La']  # that pass + at most La - 1 decode steps
+  assert f['ours']['greedy_in_tree']['llm_passes'] == 1
+  assert f['ours']['greedy_in_tree']['llm_tokens'] == f['ours']['candidates']['llm_tokens']
 
 
 def test_summary_figures():

@@ -1,4 +1,6 @@
 """ViT: parity with transformers' InstructBlipVisionModel, normalisation, jit, errors, full-size count."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -132,3 +134,19 @@ def test_navid_7b_vision_param_count():
   out = jax.eval_shape(lambda p, x: vision.encode(p, cfg, x, jnp.bfloat16), shapes,
                        jax.ShapeDtypeStruct((2, 224, 224, 3), jnp.uint8))
   assert out.shape == (2, 256, 1408) and out.dtype == jnp.bfloat16
+
+
+def test_scan_unroll_same_params_and_features(ref):
+  """vision.scan_unroll changes only how the block loop compiles: the same parameter tree
+  and the same features (the HF reference's) whether 1, 2 or all blocks per iteration."""
+  img, _, sd = ref
+  params = weights.params_from_hf_vision(sd, CFG)
+  want = np.asarray(vision.encode(params, CFG, img))
+  for u in (2, 3, 8):
+    cfg = dataclasses.replace(CFG, scan_unroll=u)
+    assert jax.tree_util.tree_structure(vision.init_vision(jax.random.key(0), cfg)) == \
+        jax.tree_util.tree_structure(params)
+    got = np.asarray(jax.jit(lambda p, x: vision.encode(p, cfg, x))(params, img))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+  with pytest.raises(ValueError, match='scan_unroll'):
+    VisionConfig(scan_unroll=0)
