@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, llm, model, sequence
+from navid_jax import actions, llm, model, sequence, vision
 from navid_jax import agent as agent_lib
 from navid_jax.bench_navid import (BENCH_INSTRUCTION, bench_tokenizer, instruction_arrays, param_bytes,
                                    random_frames, random_navid_params)
@@ -312,6 +312,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
       'ours': step_costs(bench, args.peak_flops, args.bandwidth)}
   floor = rows.header['floor']
   base = dict(section='latency', preset=args.preset, batch=1, dtype=cfg.dtype)
+  if getattr(args, 'parts', False):
+    parts_rows(bench, base, rows, args.iters, args.warmup)
   ours = [m for m in ('greedy', 'greedy_in_tree', 'candidates') if m in args.modes]
   state = bench.reset(1) if ours else None
   done = 0
@@ -341,6 +343,24 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
         row = _error(row, e)
       rows.append(row)
   del state
+
+
+def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int) -> None:
+  """Where a query step's time goes: one frame through the vision tower alone, and through
+  the whole frame encoder (ViT, Q-Former, pooling, projector), at B = 1."""
+  cfg, p = bench.cfg, bench.params
+  fr = bench.frames[0]
+  ids, msk = instruction_arrays(cfg, bench.ins, 1)
+  fns = {'part_vision': jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, cfg.compute_dtype,
+                                                                 final_norm=False)),
+         'part_encode_frames': jax.jit(lambda p, f: model.encode_frames(p, cfg, f, ids, msk))}
+  for mode, fn in fns.items():
+    row = dict(base, mode=mode)
+    try:
+      row.update(bench_model.time_fn(lambda: fn(p, fr), iters, warmup, jax.block_until_ready))
+    except Exception as e:  # noqa: BLE001
+      row = _error(row, e)
+    rows.append(row)
 
 
 def throughput_section(args, rows: Recorder) -> None:
@@ -418,7 +438,7 @@ def summary(rows: list[Row], floor: dict | None) -> dict[str, float]:
   growth from the shortest to the longest history, speedups over (c) at the longest, and
   (b) over the one-read floor."""
   ms = {(r['mode'], r['hist']): r['ms_median'] for r in rows
-        if r.get('section') == 'latency' and 'ms_median' in r}
+        if r.get('section') == 'latency' and 'ms_median' in r and 'hist' in r}
   hs = sorted({h for _, h in ms})
   out: dict[str, float] = {}
   if not hs:
@@ -474,6 +494,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   help="the agent's query-suffix room for instruction tokens (AgentConfig."
                        "suffix_instruction_len): 0 = the model's max_instruction_len, -1 = the "
                        'benchmark instruction rounded up to 16')
+  ap.add_argument('--parts', action='store_true',
+                  help='also time the vision tower and the whole frame encoder alone (B = 1)')
   ap.add_argument('--iters', type=int, default=10)
   ap.add_argument('--warmup', type=int, default=2)
   ap.add_argument('--bandwidth', type=float, default=3.0e12, help='memory bandwidth for the floor, B/s')
@@ -523,6 +545,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f'at {f["peak_flops"] / 1e12:.0f} TFLOP/s')
   for k, v in result['summary'].items():
     print(f'{k}: {v:.3f}')
+  for r in rows:
+    if r.get('mode', '').startswith('part_') and 'ms_median' in r:
+      print(f'{r["mode"]}_ms: {r["ms_median"]:.3f}')
   rows.dump()
   print(f'wrote {args.out}')
   return result
