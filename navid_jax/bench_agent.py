@@ -346,18 +346,41 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
 
 
 def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int) -> None:
-  """Where a query step's time goes: one frame through the vision tower alone, and through
-  the whole frame encoder (ViT, Q-Former, pooling, projector), at B = 1."""
+  """Where a query step's time goes, at B = 1: one frame through the vision tower alone and
+  through the whole frame encoder (ViT, Q-Former, pooling, projector); and the LLM pass
+  alone over as many tokens as (b)'s query (append + suffix + candidates) into a cache of
+  the agent's S slots (causal mask over the cache: the same matmul and attention sizes)."""
   cfg, p = bench.cfg, bench.params
+  ag = bench.agents['candidates']
   fr = bench.frames[0]
   ids, msk = instruction_arrays(cfg, bench.ins, 1)
-  fns = {'part_vision': jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, cfg.compute_dtype,
-                                                                 final_norm=False)),
-         'part_encode_frames': jax.jit(lambda p, f: model.encode_frames(p, cfg, f, ids, msk))}
-  for mode, fn in fns.items():
-    row = dict(base, mode=mode)
+  t = ag.nh + ag.Ls + ag.Lp + ag.A * ag.Lt
+  dt = cfg.compute_dtype
+  emb = jax.random.normal(bench.key, (1, t, cfg.llm.width), dt)
+  start = ag.S - t
+  pos = jnp.arange(start, ag.S, dtype=jnp.int32)[None]
+  mask = (jnp.arange(ag.S)[None, None, :] <= pos[:, :, None])
+
+  def llm_pass(p, cache):
+    return llm.forward(p['llm'], cfg.llm, emb, pos, mask, cache, pos, dtype=dt, return_logits=False)[2]
+
+  fns = {'part_vision': (jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, dt, final_norm=False)),
+                         lambda: (fr,)),
+         'part_encode_frames': (jax.jit(lambda p, f: model.encode_frames(p, cfg, f, ids, msk)), lambda: (fr,)),
+         'part_llm_pass': (jax.jit(llm_pass, donate_argnums=1), None)}
+  for mode, (fn, inputs) in fns.items():
+    row = dict(base, mode=mode, **({'llm_tokens': t} if mode == 'part_llm_pass' else {}))
     try:
-      row.update(bench_model.time_fn(lambda: fn(p, fr), iters, warmup, jax.block_until_ready))
+      if inputs is None:  # the cache is donated and handed back, as in act()
+        box = {'c': llm.init_cache(cfg.llm, 1, ag.S, dt)}
+        def call():
+          box['c'] = fn(p, box['c'])
+          return box['c'].k
+        row.update(bench_model.time_fn(call, iters, warmup, jax.block_until_ready))
+        del box
+      else:
+        x = inputs()
+        row.update(bench_model.time_fn(lambda: fn(p, *x), iters, warmup, jax.block_until_ready))
     except Exception as e:  # noqa: BLE001
       row = _error(row, e)
     rows.append(row)

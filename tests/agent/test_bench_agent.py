@@ -19,7 +19,7 @@ def result(tmp_path_factory):
   """One run: latency at h = 3 (all three modes), throughput at B = 1 (shares the latency
   section's compiled step), 2-step scans."""
   out = tmp_path_factory.mktemp('bench') / 'bench_agent.json'
-  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--out', str(out)])
+  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--parts', '--out', str(out)])
   (bench,) = bench_agent._BENCHES.values()  # the run's model and compiled steps
   return res, json.loads(out.read_text()), bench
 
@@ -28,7 +28,10 @@ def test_every_configuration_timed(result):
   res, saved, _ = result
   rows = saved['rows']
   assert not [r for r in rows if 'error' in r], [r['error'] for r in rows if 'error' in r]
-  lat = {(r['mode'], r['hist']) for r in rows if r['section'] == 'latency'}
+  lat = {(r['mode'], r['hist']) for r in rows if r['section'] == 'latency' and 'hist' in r}
+  parts = {r['mode']: r for r in rows if r['mode'].startswith('part_')}
+  assert set(parts) == {'part_vision', 'part_encode_frames', 'part_llm_pass'}
+  assert parts['part_llm_pass']['llm_tokens'] == saved['floor']['ours']['candidates']['llm_tokens']
   assert lat == {('ours_greedy', 3), ('ours_greedy_in_tree', 3), ('ours_candidates', 3), ('baseline_greedy', 3)}
   # Random weights: greedy's answer is free text (the fallback decoded it), and the
   # in-tree row, with the fallback off, has no valid answer.
