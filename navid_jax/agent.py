@@ -4,7 +4,7 @@ Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D widt
 V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La)):
+Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La) rounded up to 8):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
   [P, P + (C+1)*Nh)      ring: history frame k at P + (k mod (C+1))*Nh
   [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
@@ -150,7 +150,9 @@ class Agent:
     self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
     self.sfx0 = self.P + self.R * self.nh
     self.ans0 = self.sfx0 + self.Ls
-    self.S = self.ans0 + max(self.Lp + self.A * self.Lt, self.La)  # the same S in both decode modes
+    # The same S in both decode modes, rounded up to a multiple of 8: the slack slots are
+    # never written, and an even cache length keeps attention on cuDNN without padding it.
+    self.S = -(-(self.ans0 + max(self.Lp + self.A * self.Lt, self.La)) // 8) * 8
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
     if last_pos >= cfg.llm.max_len:
       raise ValueError(f'max_steps={agent_cfg.max_steps} needs positions up to {last_pos}, beyond '

@@ -299,8 +299,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   ag = bench.agents['candidates']
   c = cache_info(ag)
   rows.header.update(cache=c, param_dtype=jnp.dtype(jax.tree_util.tree_leaves(bench.params)[0].dtype).name)
-  print(f'[{args.preset}] cache: S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La) = {c["P"]} + {c["R"]}*{c["Nh"]} + '
-        f'{c["Ls"]} + max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) = {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
+  print(f'[{args.preset}] cache: S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La), rounded up to 8 = {c["P"]} + {c["R"]}*{c["Nh"]} + '
+        f'{c["Ls"]} + max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) -> {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
         f'{c["bytes_per_episode"] / 2**30:.3f} GiB per episode', flush=True)
   if hist[-1] > ag.C:
     print(f'warning: history {hist[-1]} > ring capacity {ag.C}: the window holds only {ag.C} frames')

@@ -330,6 +330,9 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
       state = fresh()  # a failed step may have consumed the donated state
     except Exception as e2:  # noqa: BLE001
       return rows + [_error_row(dict(common, mode='init'), e2)]
+  if not getattr(args, 'per_sample', True):
+    del state
+    return rows
   nq = len(trajs[0]['steps'])
   groups = [g for g in np.array_split(np.arange(nq), min(args.buckets, nq)) if len(g)]
   sb = args.sample_batch
@@ -411,6 +414,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                   help='per-sample: record an out-of-memory bucket as an error instead of halving '
                        '--sample-batch and running the pass again (samples/s is per sample either way)')
   ap.add_argument('--buckets', type=int, default=4, help='per-sample length buckets (compiles)')
+  ap.add_argument('--no-per-sample', dest='per_sample', action='store_false',
+                  help='the packed row (and its MFU) alone, without the per-sample baseline')
   ap.add_argument('--pad-multiple', type=int, default=64)
   ap.add_argument('--iters', type=int, default=10)
   ap.add_argument('--warmup', type=int, default=2)

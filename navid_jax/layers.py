@@ -11,8 +11,9 @@ Two implementations, the same function: `xla` (the einsum/softmax below, T x S l
 materialised in fp32) and `cudnn` (`jax.nn.dot_product_attention`'s cuDNN flash kernel,
 a boolean mask passed as an additive bias). The environment variable NAVID_ATTENTION
 picks one at trace time: `auto` (default) takes cuDNN where it applies (GPU, bf16/fp16
-q/k/v, head dim a multiple of 8 and <= 128, even T and S: cuDNN's backward refuses odd
-lengths) and XLA elsewhere (every CPU run); `xla` forces the einsum path; `cudnn` forces
+q/k/v, head dim a multiple of 8 and <= 128; odd T or S, which cuDNN's backward refuses,
+are padded by one masked key / one ignored query row, `pad_to_even`: ViT-g's 257 tokens,
+the agent's odd query and cache lengths) and XLA elsewhere (every CPU run); `xla` forces the einsum path; `cudnn` forces
 cuDNN (an error naming why where it cannot apply). The cuDNN path passed its GPU test
 (tests/model/test_attention.py: forward and gradients against XLA, masks, GQA, rows with
 no allowed key) on an NVIDIA H100 on 2026-12-13; `navid_7b` prefill-1536 takes 42.8 ms
@@ -34,8 +35,9 @@ ATTENTION_ENV = 'NAVID_ATTENTION'
 ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
 
 
-def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str:
-  """Why the cuDNN flash kernel cannot run this attention ('' if it can)."""
+def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, lengths: bool = True) -> str:
+  """Why the cuDNN flash kernel cannot run this attention ('' if it can); `lengths=False`:
+  leaving odd T or S aside (`attention` pads those)."""
   if jax.default_backend() != 'gpu':
     return f'backend is {jax.default_backend()!r}, not gpu'
   dts = {jnp.dtype(x.dtype) for x in (q_BTNH, k_BSKH, v_BSKH)}
@@ -45,7 +47,7 @@ def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> str
   if h % 8 or h > 128:
     return f'head dim {h}; cuDNN needs a multiple of 8, at most 128'
   t, s = q_BTNH.shape[1], k_BSKH.shape[1]
-  if t % 2 or s % 2:
+  if lengths and (t % 2 or s % 2):
     return f'T={t}, S={s}; cuDNN (its backward) needs both even'
   return ''
 
@@ -57,7 +59,7 @@ def attention_impl(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array) -> s
     raise ValueError(f'{ATTENTION_ENV}={choice!r} unknown; expected one of {ATTENTION_IMPLS}')
   if choice == 'xla':
     return 'xla'
-  why = _cudnn_unfit(q_BTNH, k_BSKH, v_BSKH)
+  why = _cudnn_unfit(q_BTNH, k_BSKH, v_BSKH, lengths=False)  # odd lengths: padded to even
   if choice == 'cudnn' and why:
     raise ValueError(f'{ATTENTION_ENV}=cudnn cannot run here: {why}')
   return 'xla' if why else 'cudnn'
@@ -95,6 +97,9 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
   g = n // k
   scale = h ** -0.5 if scale is None else scale
   if attention_impl(q_BTNH, k_BSKH, v_BSKH) == 'cudnn':
+    if t % 2 or k_BSKH.shape[1] % 2:
+      q2, k2, v2, m2 = pad_to_even(q_BTNH, k_BSKH, v_BSKH, mask_BTS)
+      return _attention_cudnn(q2, k2, v2, m2, scale)[:, :t]
     return _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale)
   q_BTKGH = q_BTNH.reshape(b, t, k, g, h)
   logits_BKGTS = jnp.einsum('BTKGH,BSKH->BKGTS', q_BTKGH, k_BSKH,
@@ -109,6 +114,19 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
     probs = jnp.where(m, probs, 0.0)  # fully masked rows -> zeros
   out_BTKGH = jnp.einsum('BKGTS,BSKH->BTKGH', probs.astype(v_BSKH.dtype), v_BSKH)
   return out_BTKGH.reshape(b, t, n, h)
+
+
+def pad_to_even(q_BTNH, k_BSKH, v_BSKH, mask_BTS=None):
+  """(q, k, v, mask) with T and S padded by one where odd (cuDNN's backward needs even
+  lengths): the padded key is masked out of every row and the padded query row sees no
+  key, so the first T rows of the attention are unchanged. mask None: all True."""
+  t, s = q_BTNH.shape[1], k_BSKH.shape[1]
+  pt, ps = t % 2, s % 2
+  pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0))) if n else x
+  mask = jnp.ones((1, t, s), bool) if mask_BTS is None else mask_BTS
+  mask = mask[None] if mask.ndim == 2 else mask
+  mask = jnp.pad(mask.astype(bool), ((0, 0), (0, pt), (0, ps)), constant_values=False)
+  return pad(q_BTNH, pt), pad(k_BSKH, ps), pad(v_BSKH, ps), mask
 
 
 def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):

@@ -77,7 +77,7 @@ def test_candidate_scores_equal_from_scratch(setup):
   logits computed without cache, one full sequence per candidate; the choice is their argmax,
   and also the argmax of the from-scratch log-likelihoods ('sum')."""
   tok, cfg, params, ag, instr, frames, forced = setup
-  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and ag.S == ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)
+  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and 0 <= ag.S - (ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)) < 8 and ag.S % 8 == 0
   st = ag.reset(params, instr[:1])
   st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
   ids, msk = helpers.instruction_arrays(cfg, instr[:1])
@@ -95,7 +95,7 @@ def test_candidate_scores_equal_from_scratch(setup):
   np.testing.assert_allclose(info.scores[0], ref, atol=1e-4)
   assert int(info.action[0]) == int(np.argmax(ref)) == int(np.argmax(sums))
   flat = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, share_answer_prefix=False))
-  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and flat.S - flat.ans0 == ag.A * ag.Lc
+  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and 0 <= flat.S - flat.ans0 - ag.A * ag.Lc < 8
 
 
 def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):

@@ -51,7 +51,7 @@ def test_every_configuration_timed(result):
 def test_cache_and_floor_recorded(result):
   _, saved, _ = result
   c = saved['cache']
-  assert c['S'] == c['P'] + c['R'] * c['Nh'] + c['Ls'] + max(c['Lp'] + c['A'] * c['Lt'], c['La']) and c['R'] == c['C'] + 1
+  assert 0 <= c['S'] - (c['P'] + c['R'] * c['Nh'] + c['Ls'] + max(c['Lp'] + c['A'] * c['Lt'], c['La'])) < 8 and c['R'] == c['C'] + 1
   assert c['Lc'] < c['La'] and c['Lp'] + c['Lt'] == c['Lc'] and c['Lp'] >= 4  # trimmed; "The next action is" shared
   cfg = PRESETS['tiny'].llm
   assert c['bytes_per_slot'] == cfg.depth * 2 * cfg.kv_heads * cfg.head_dim * 4  # fp32 tiny

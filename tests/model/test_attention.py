@@ -28,13 +28,27 @@ def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   with pytest.raises(ValueError, match=r"NAVID_ATTENTION='flash' unknown; expected one of"):
     layers.attention(q, k, v)
   monkeypatch.setenv(layers.ATTENTION_ENV, 'cudnn')
-  q3, k3, v3 = _qkv(jax.random.key(0), 1, 3, 5, 2, 1, 8, jnp.bfloat16)
+  q3, k3, v3 = _qkv(jax.random.key(0), 1, 3, 5, 2, 1, 8, jnp.float32)
   with pytest.raises(ValueError, match='NAVID_ATTENTION=cudnn cannot run here: '):
     layers.attention(q3, k3, v3, jnp.ones((3, 5), bool))
   monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
-  assert layers.attention_impl(q3, k3, v3) == 'xla'  # odd T (ViT-g's 257 tokens)
+  # odd T and S (ViT-g's 257 tokens) go to cuDNN too, padded to even
+  assert layers.attention_impl(*(x.astype(jnp.bfloat16) for x in (q3, k3, v3))) == want
   monkeypatch.setenv(layers.ATTENTION_ENV, 'xla')
   assert layers.attention_impl(q, k, v) == 'xla'
+
+
+@pytest.mark.parametrize('t,s,masked', [(3, 5, True), (3, 5, False), (4, 7, True), (5, 4, False), (6, 6, True)])
+def test_pad_to_even_leaves_the_attention_unchanged(t, s, masked):
+  """Odd T/S padded by one (what the cuDNN path does): the first T rows equal the
+  unpadded attention, here both through the XLA path; the padded key is never attended."""
+  q, kk, v = _qkv(jax.random.key(t + s), 2, t, s, 4, 2, 8, jnp.float32)
+  mask = jnp.asarray(np.random.default_rng(t).random((2, t, s)) > 0.3) if masked else None
+  q2, k2, v2, m2 = layers.pad_to_even(q, kk, v, mask)
+  assert q2.shape[1] % 2 == 0 and k2.shape[1] % 2 == 0 and m2.shape[1:] == (q2.shape[1], k2.shape[1])
+  assert not bool(m2[:, :, s:].any()) and not bool(m2[:, t:].any())
+  got = layers.attention(q2, k2, v2, m2)[:, :t]
+  np.testing.assert_allclose(np.asarray(got), np.asarray(layers.attention(q, kk, v, mask)), atol=1e-6)
 
 
 def _case(t, s, n, k, h, masked):
@@ -51,7 +65,8 @@ def _case(t, s, n, k, h, masked):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize('t,s,n,k,h,masked', [(64, 64, 8, 2, 64, True), (10, 96, 4, 4, 128, True),
-                                              (32, 32, 8, 8, 64, False), (256, 256, 16, 16, 88, False)])
+                                              (32, 32, 8, 8, 64, False), (256, 256, 16, 16, 88, False),
+                                              (257, 257, 16, 16, 88, False), (13, 37, 4, 2, 64, True)])
 def test_cudnn_matches_xla_forward_and_grads(monkeypatch, t, s, n, k, h, masked):
   q, kk, v, mask = _case(t, s, n, k, h, masked)
 

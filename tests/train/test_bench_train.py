@@ -101,6 +101,14 @@ def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
   assert jax.devices()[0].device_kind in text and 'mfu_pct' in text
 
 
+def test_packed_alone(stub_step, tmp_path):
+  """--no-per-sample: the packed row (its MFU) only; no per-sample batch is built."""
+  res = bench_train.main(SMALL + ['--no-per-sample', '--out', str(tmp_path / 'bt.json')])
+  assert [(r['mode'], r['bucket']) for r in res['rows']] == [('packed', 'all')]
+  assert stub_step and all(ids[0] == 1 for ids, _ in stub_step)  # only --batch 1 packed rows
+  assert res['summary']['tiny']['speedup'] is None
+
+
 def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
   def boom(*a, **k):
     raise MemoryError('RESOURCE_EXHAUSTED: fake OOM')
