@@ -13,7 +13,8 @@ Rows (added to `python -m experiments.bench model` through `navid_rows`, a hook 
 Random weights throughout, made directly in the requested dtype leaf by leaf on device
 (`random_navid_params`): a 7B model never exists in fp32 or on the host.
 
-Also used by `bench_agent`: `bench_tokenizer`, `BENCH_INSTRUCTION`, `param_bytes`.
+Also used by `bench_agent` and `bench_reencode`: `bench_tokenizer`, `BENCH_INSTRUCTION`,
+`param_bytes`, `instruction_arrays`, `random_frames`.
 """
 from __future__ import annotations
 
