@@ -13,6 +13,10 @@ What acts (`Policy.kind`):
            depend on the batch it runs in.
   forward  FORWARD at every step.
   expert   the oracle (`sim.expert`, as in `pipeline.collect_oracle`): the upper bound.
+           With `expert_noise` p > 0, each step's primitive is replaced, with chance p, by
+           a uniformly random move (forward / left / right; its own key stream per
+           episode), and the expert replans from wherever that leaves it: how much per-step
+           disagreement with the expert a policy can afford (experiments/RESULTS.md).
   seq2seq  'seq2seq-rgb', the paper's RGB-Seq2Seq (`navid_jax.seq2seq`) from its run
            directory (`load_seq2seq`, trained by `python -m experiments.train_seq2seq`):
            argmax over 4 primitives each step, its GRU state carried through the scan.
@@ -79,11 +83,13 @@ class Policy:
   params: Any = None
   stop_prob: float = 0.01
   source: dict = dataclasses.field(default_factory=dict)
+  expert_noise: float = 0.0
 
 
-def baseline_policy(name: str, stop_prob: float = 0.01) -> Policy:
+def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.0) -> Policy:
   """A baseline by name (`BASELINES`, but not the trained ones: `load_seq2seq`); stop_prob is
-  the random baseline's per-step STOP chance."""
+  the random baseline's per-step STOP chance, expert_noise the expert's per-step chance of a
+  random move instead of its own."""
   if name in TRAINED_BASELINES:
     raise ValueError(f'baseline {name!r} is a trained policy: load it from its run directory '
                      f'(load_seq2seq; CLI: --baseline {name} --run-dir DIR)')
@@ -91,6 +97,13 @@ def baseline_policy(name: str, stop_prob: float = 0.01) -> Policy:
     raise ValueError(f'unknown baseline {name!r}; expected one of {BASELINES}')
   if not 0.0 <= stop_prob <= 1.0:
     raise ValueError(f'random stop probability must lie in [0, 1], got {stop_prob}')
+  if not 0.0 <= expert_noise <= 1.0:
+    raise ValueError(f'expert noise must lie in [0, 1], got {expert_noise}')
+  if expert_noise and name != 'expert':
+    raise ValueError(f'expert noise {expert_noise} applies to the expert baseline only, not {name!r}')
+  if expert_noise:
+    return Policy(f'expert-noise{expert_noise:g}', name, expert_noise=expert_noise,
+                  source={'baseline': name, 'expert_noise': expert_noise})
   return Policy(name, name, stop_prob=stop_prob, source={'baseline': name, 'stop_prob': stop_prob})
 
 
@@ -244,8 +257,16 @@ def _random_prims(keys_B, t, stop_prob: float):
   return jnp.where(u[:, 0] < stop_prob, sim_config.STOP, move)
 
 
+def _noisy(prims, keys_B, t, noise: float):
+  """prims, each replaced w.p. `noise` by a uniform random move (its own key stream)."""
+  k = jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, 104_729), t))(keys_B)
+  u = jax.vmap(lambda k: jax.random.uniform(k, ()))(k)
+  move = _random_prims(jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys_B), t, 0.0)
+  return jnp.where(u < noise, move, prims)
+
+
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int):
+def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int, noise: float = 0.0):
   """jit of run(params, scenes_B, episodes_B, agent_state, key, keys_B) -> dict (see `rollout`)."""
   _, step, observe, expert_setup, expert = pipeline._world_fns(scfg)
   T = scfg.max_steps
@@ -271,6 +292,8 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int)
         queried = jnp.ones((b,), bool)   # every step is one decision of the policy
       elif kind == 'expert':
         prim, idx = expert(occ, fields, eps, state.pose, idx)
+        if noise:
+          prim = _noisy(prim, keys_B, t, noise)
       elif kind == 'forward':
         prim = jnp.full((b,), sim_config.FORWARD, jnp.int32)
       else:
@@ -309,7 +332,7 @@ def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array,
     ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts])
   elif policy.kind == 'seq2seq':
     ast = policy.agent.reset(policy.params, policy.agent.encode(w.texts))
-  fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec))
+  fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec), float(policy.expert_noise))
   args = (policy.params, w.scenes, w.episodes, ast, key, keys_B)
   ck = (fn, len(w.texts))
   t0 = time.perf_counter()

@@ -11,6 +11,7 @@ import pathlib
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -136,6 +137,26 @@ def test_random_baseline_keys():
     evaluation.baseline_policy('seq2seq-rgb')
   with pytest.raises(ValueError, match="'walk'"):
     evaluation.baseline_policy('walk')
+
+
+def test_expert_noise():
+  """--expert-noise p: each primitive replaced w.p. p by a random move (deterministic per
+  episode key and step, its own stream); 0 leaves the expert alone; bad values are named."""
+  base = jax.random.key(5)
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(400))
+  prims = jnp.zeros((400,), jnp.int32)  # all STOP: a replaced one is a move (1..3)
+  np.testing.assert_array_equal(np.asarray(evaluation._noisy(prims, keys, 3, 0.0)), 0)
+  assert set(np.unique(np.asarray(evaluation._noisy(prims, keys, 3, 1.0)))) == {1, 2, 3}
+  got = np.asarray(evaluation._noisy(prims, keys, 3, 0.3))
+  assert 0.2 < (got != 0).mean() < 0.4
+  np.testing.assert_array_equal(np.asarray(evaluation._noisy(prims[:7], keys[:7], 3, 0.3)), got[:7])
+  assert not np.array_equal(np.asarray(evaluation._noisy(prims, keys, 4, 0.3)), got)
+  p = evaluation.baseline_policy('expert', expert_noise=0.25)
+  assert (p.name, p.kind, p.expert_noise) == ('expert-noise0.25', 'expert', 0.25)
+  with pytest.raises(ValueError, match='expert noise must lie in'):
+    evaluation.baseline_policy('expert', expert_noise=1.5)
+  with pytest.raises(ValueError, match="expert baseline only, not 'random'"):
+    evaluation.baseline_policy('random', expert_noise=0.1)
 
 
 def test_expert_succeeds():
