@@ -279,13 +279,13 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int,
     def body(c, t):
       state, ast, idx = c
       live = ~state.done
-      queried = invalid = jnp.zeros((b,), bool)
+      queried = invalid = one_pass = jnp.zeros((b,), bool)
       act = jnp.full((b,), -1, jnp.int32)
       frame = None
       if kind == 'agent':
         frame = observe(state)
         ast, prim, info = agent.act_fn(params, ast, frame, jax.random.fold_in(key, t))
-        queried, invalid, act = info.queried, info.invalid, info.action
+        queried, invalid, act, one_pass = info.queried, info.invalid, info.action, info.one_pass
       elif kind == 'seq2seq':
         frame = observe(state)
         ast, prim, _ = agent.act_fn(params, ast, frame)
@@ -304,14 +304,15 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int,
       else:
         rec = frame[:n_rec] if frame is not None else observe(jax.tree.map(lambda x: x[:n_rec], state))
       state = step(state, prim)
-      return (state, ast, idx), (prim, live, queried & live, invalid & live, act, rec)
+      return (state, ast, idx), (prim, live, queried & live, invalid & live, act, rec, one_pass & live)
 
     init = (state, ast, jnp.zeros((b,), jnp.int32))
     (state, _, _), ys = jax.lax.scan(body, init, jnp.arange(T))
     sw = lambda x: jnp.swapaxes(x, 0, 1)
-    prims, live, queried, invalid, act, rec = map(sw, ys)
+    prims, live, queried, invalid, act, rec, one_pass = map(sw, ys)
     metrics = {rkey(r): jax.vmap(lambda st, r=r: env_lib.episode_metrics(st, scfg, r))(state) for r in RADII}
-    return dict(primitives=prims, valid=live, queried=queried, invalid=invalid, actions=act, frames=rec,
+    return dict(primitives=prims, valid=live, queried=queried, invalid=invalid, one_pass=one_pass,
+                actions=act, frames=rec,
                 metrics=metrics, track=state.track, track_len=state.track_len, stopped=state.stopped,
                 path_length=state.path_length, steps=state.t, error=state.error)
   return jax.jit(run)
@@ -400,6 +401,7 @@ def _record(policy: Policy, split: str, index: int, w: pipeline.Worlds, out: dic
       path_length=float(out['path_length'][b]), steps=int(out['steps'][b]),
       stopped=bool(out['stopped'][b]), error=bool(out['error'][b]), geodesic=float(w.episodes.geodesic[b]),
       queries=int(out['queried'][b].sum()), invalid_actions=int(out['invalid'][b].sum()),
+      one_pass_queries=int(out['one_pass'][b].sum()),
       primitives=[int(p) for p in out['primitives'][b][valid]],
       actions=[labels[t] for t in np.nonzero(out['queried'][b])[0]] if policy.kind == 'agent' else [],
       track=np.round(out['track'][b][:n], 4).tolist())
@@ -429,9 +431,12 @@ def summarize(policy: Policy, res: dict) -> dict:
   queries = sum(r['queries'] for r in recs)
   invalid = sum(r['invalid_actions'] for r in recs)
   share = 1.0 if queries == 0 or policy.kind != 'agent' else 1.0 - invalid / queries
+  # Queries answered by their one LLM pass (greedy: the answer was in the candidate tree).
+  one_pass = sum(r.get('one_pass_queries', 0) for r in recs) / queries if queries else None
   ok = ~np.asarray([r['error'] for r in recs], bool)   # episodes the sampler could not build
   return dict(radius={r: metrics_lib.aggregate({k: v[ok] for k, v in m.items()}) for r, m in res['metrics'].items()},
               sampler_failures=int((~ok).sum()), valid_action_share=share, queries=queries, invalid_actions=invalid,
+              one_pass_share=one_pass,
               mean_steps=float(np.mean([r['steps'] for r in recs])), **res['timing'])
 
 

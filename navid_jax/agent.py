@@ -74,6 +74,9 @@ class Info(NamedTuple):
   invalid: jax.Array        # bool[B] greedy answer did not parse (executed as stop)
   scores: jax.Array         # f32[B,A] candidate scores (AgentConfig.score; 0 in greedy mode
                             #   and where not queried), in actions.all_actions order
+  one_pass: jax.Array       # bool[B] queried and answered by the query's one LLM pass
+                            #   (candidates: always; greedy: the answer is in the candidate
+                            #   tree, no token-by-token decoding ran for this row)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -262,9 +265,9 @@ class Agent:
       _, cache, slots = self._run(params, state.cache, state.slots, hm, hist_BND, ring)
       return (cache, slots, jnp.full((b,), -1, jnp.int32), jnp.zeros((b, v), jnp.float32),
               jnp.full((b, self.La), self.tp.pad_id, jnp.int32), jnp.zeros((b,), bool),
-              jnp.zeros((b, self.A), jnp.float32))
+              jnp.zeros((b, self.A), jnp.float32), jnp.zeros((b,), bool))
 
-    cache, slots, action, logits, answer, invalid, scores = jax.lax.cond(
+    cache, slots, action, logits, answer, invalid, scores, one_pass = jax.lax.cond(
         jnp.any(need), lambda: self._query(params, state, hist, cur_BND, need, kq), append_only)
     action = jnp.where(need, action, -1)
     # Fill the queue where queried (an invalid greedy answer executes as stop).
@@ -286,7 +289,7 @@ class Agent:
     new = state._replace(cache=cache, slots=slots, t=t + live, queue=queue, qlen=qlen,
                          steps=state.steps + live, done=done)
     scores = jnp.where(need[:, None], scores, 0.0)
-    return new, prim, Info(need, action, logits, answer, invalid, scores)
+    return new, prim, Info(need, action, logits, answer, invalid, scores, one_pass & need)
 
   def _query(self, params, state: AgentState, hist, cur_BND, need, key):
     """One LLM pass over [frame t's history tokens, the suffix, (the A candidates)] for the
@@ -326,7 +329,7 @@ class Agent:
       action, scores = self._choose(params, hidden[:, self.nh + self.Ls:], logits, key)
       answer = jnp.full((b, self.La), self.tp.pad_id, jnp.int32)
       invalid = jnp.zeros((b,), bool)
-      return cache, slots, action, logits, answer, invalid, scores
+      return cache, slots, action, logits, answer, invalid, scores, need
     free = lambda rows, cache, slots: self._free_text(params, cache, slots, logits, t, pos_last, rows, key)
     if tree:
       aligned = self._aligned(params, hidden[:, self.nh + self.Ls:], logits)
@@ -348,10 +351,11 @@ class Agent:
           self._tree_fallback(miss), fallback, lambda: (cand_ans, a_hit, cache, slots))
     else:
       answer, action, cache, slots = free(need, cache, slots)
+      hit = jnp.zeros((b,), bool)
     invalid = need & (action < 0)
     action = jnp.where(invalid, 0, action)
     scores = jnp.zeros((b, self.A), jnp.float32)
-    return cache, slots, action, logits, answer, invalid, scores
+    return cache, slots, action, logits, answer, invalid, scores, hit
 
   def _tree_fallback(self, miss_B):
     """Whether any row's greedy answer left the candidate tree (the token-by-token pass

@@ -166,6 +166,7 @@ class _Bench:
     del box
     if decode != 'candidates':  # did the model's greedy answer parse (be a candidate)?
       res['answer_valid'] = float(np.mean(~np.asarray(info.invalid)))
+      res['one_pass'] = float(np.mean(np.asarray(info.one_pass)))  # answered in the candidate tree
     return res
 
 

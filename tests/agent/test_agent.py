@@ -123,6 +123,7 @@ def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):
 def test_batched_equals_one_by_one(setup, batched):
   tok, cfg, params, ag, instr, frames, forced = setup
   _, infos, prims = batched
+  assert all((i.one_pass == i.queried).all() for i in infos)  # candidate scoring: always one pass
   for b in range(3):
     _, infos_b, prims_b = _run(ag, params, instr, frames, forced, [b])
     np.testing.assert_array_equal(prims_b[0], prims[b])
@@ -259,15 +260,19 @@ def test_greedy_tree_equals_token_by_token_greedy(setup):
     out = []
     for t in range(steps):
       st, prim, info = ag_.act(p, st, frames[rows, t], jax.random.key(t), jnp.asarray(forced[t, rows]))
-      out.append(jax.device_get((info.answer, info.action, info.invalid, prim)))
+      out.append(jax.device_get((info.answer, info.action, info.invalid, prim, info.one_pass, info.queried)))
     return st, out
+
+  def same(x_steps, y_steps):  # answers, actions, invalid flags, primitives
+    for x, y in zip(x_steps, y_steps):
+      for u, w in zip(x[:4], y[:4]):
+        np.testing.assert_array_equal(u, w)
 
   # Random weights: the greedy answer is free text, not a candidate.
   _, a = answers(tree, params, [0, 1], 3)
   _, b = answers(plain, params, [0, 1], 3)
-  for x, y in zip(a, b):
-    for u, w in zip(x, y):
-      np.testing.assert_array_equal(u, w)
+  same(a, b)
+  assert not any(x[4].any() for x in a + b)  # no row answered in one pass
   # A model whose greedy answer is a candidate sentence.
   st = tree.reset(params, [instr[0]])
   last = int(np.asarray(st.sfx.ids)[0, int(st.sfx_last[0])])
@@ -277,9 +282,9 @@ def test_greedy_tree_equals_token_by_token_greedy(setup):
   bigram = _bigram_params(params, cfg, chain)
   _, a = answers(tree, bigram, [0, 1], 2)
   _, b = answers(plain, bigram, [0, 1], 2)
-  for x, y in zip(a, b):
-    for u, w in zip(x, y):
-      np.testing.assert_array_equal(u, w)
+  same(a, b)
+  assert all((x[4] == x[5]).all() for x in a) and a[0][5].all()  # every query in one pass
+  assert not any(x[4].any() for x in b)                          # token by token without the tree
   # The in-tree path alone gives it (the token-by-token pass switched off), and on random
   # weights it alone would not (so the fallback is what decoded those).
   class NoFallback(agent_lib.Agent):
@@ -288,11 +293,9 @@ def test_greedy_tree_equals_token_by_token_greedy(setup):
 
   only_tree = NoFallback(cfg, tok, acfg(True))
   _, c = answers(only_tree, bigram, [0, 1], 2)
-  for x, y in zip(a, c):
-    for u, w in zip(x, y):
-      np.testing.assert_array_equal(u, w)
+  same(a, c)
   _, c = answers(only_tree, params, [0, 1], 1)
   assert c[0][2].all()  # random weights: no candidate is the greedy answer
-  answer, action, invalid, _ = a[0]
+  answer, action, invalid = a[0][:3]
   np.testing.assert_array_equal(answer[:, :mask[pick].sum()], np.broadcast_to(ids[pick][mask[pick]], (2, mask[pick].sum())))
   assert list(action) == [pick, pick] and not invalid.any()

@@ -37,6 +37,7 @@ def test_every_configuration_timed(result):
   # in-tree row, with the fallback off, has no valid answer.
   valid = {r['mode']: r['answer_valid'] for r in rows if 'answer_valid' in r}
   assert set(valid) == {'ours_greedy', 'ours_greedy_in_tree'} and valid['ours_greedy_in_tree'] == 0
+  assert all(r['one_pass'] == 0 for r in rows if 'one_pass' in r)
   thr = {(r['mode'], r['batch']) for r in rows if r['section'] == 'throughput'}
   assert thr == {('scan', 1), ('query', 1)}
   assert all(r['ms_median'] > 0 for r in rows)

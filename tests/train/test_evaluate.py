@@ -87,6 +87,8 @@ def test_sampler_failures_left_out(forward_run):
   assert summ['sampler_failures'] == 1 and summ['radius']['1.0']['episodes'] == 1
   assert summ['radius']['1.0']['ne'] == 0.5 and summ['radius']['1.0']['success'] == 1.0
   assert summ['valid_action_share'] == 0.75
+  res['records'][0]['one_pass_queries'] = 3  # greedy: 3 of the 4 answers were in the candidate tree
+  assert evaluation.summarize(evaluation.Policy('a', 'agent'), res)['one_pass_share'] == 0.75
 
 
 def test_outputs_written(forward_run):
@@ -245,5 +247,6 @@ def test_agent_rollout(run_dir, tmp_path):
   assert all(r['queries'] >= 1 and len(r['actions']) == r['queries'] for r in recs)
   assert all(r['primitives'][-1] == STOP and len(r['primitives']) == r['steps'] for r in recs)
   assert res['splits']['val_seen']['valid_action_share'] == 1.0
+  assert res['splits']['val_seen']['one_pass_share'] == 1.0  # candidate scoring
   assert res['source']['step'] == 0 and res['kind'] == 'agent'
   assert (tmp_path / 'media' / 'val_seen_00000.gif').exists() and (tmp_path / 'report.html').exists()
