@@ -1,5 +1,5 @@
 """Evaluate a NaVid checkpoint or a baseline: `python -m experiments.evaluate
-(--run-dir DIR [--checkpoint best|latest|STEP] [--summaries N] | --baseline random|forward|expert [--expert-noise P]
+(--run-dir DIR [--checkpoint best|latest|STEP] [--summaries N] | --baseline random|forward|expert [--expert-noise P [--expert-noise-move random|forward]]
 | --baseline seq2seq-rgb --run-dir DIR [--checkpoint ...]) [--preset tiny]
 [--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N] [--seed S] [--out DIR]
 [--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy]`.
@@ -43,6 +43,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
   p.add_argument('--expert-noise', type=float, default=0.0,
                  help='expert baseline: chance per step that a random move replaces its primitive')
+  p.add_argument('--expert-noise-move', default='random', choices=evaluation.NOISE_MOVES,
+                 help='what replaces it: a uniform random move, or FORWARD (a policy biased to drive on)')
   p.add_argument('--summaries', type=int, default=0,
                  help='NaVid runs: episodes per route split whose expert trajectory the model describes')
   return p.parse_args(argv)
@@ -70,7 +72,7 @@ def main(argv: list[str]) -> int:
     elif a.run_dir is not None:
       policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode)
     else:
-      policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob, a.expert_noise)
+      policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob, a.expert_noise, a.expert_noise_move)
       scfg = evaluation.sim_config_for(None, a.preset, a.max_steps)
   except (FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)

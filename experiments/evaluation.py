@@ -15,8 +15,9 @@ What acts (`Policy.kind`):
   expert   the oracle (`sim.expert`, as in `pipeline.collect_oracle`): the upper bound.
            With `expert_noise` p > 0, each step's primitive is replaced, with chance p, by
            a uniformly random move (forward / left / right; its own key stream per
-           episode), and the expert replans from wherever that leaves it: how much per-step
-           disagreement with the expert a policy can afford (experiments/RESULTS.md).
+           episode), or with `expert_noise_move='forward'` by FORWARD (a policy biased to
+           drive on), and the expert replans from wherever that leaves it: how much
+           per-step disagreement with the expert a policy can afford (experiments/RESULTS.md).
   seq2seq  'seq2seq-rgb', the paper's RGB-Seq2Seq (`navid_jax.seq2seq`) from its run
            directory (`load_seq2seq`, trained by `python -m experiments.train_seq2seq`):
            argmax over 4 primitives each step, its GRU state carried through the scan.
@@ -84,9 +85,14 @@ class Policy:
   stop_prob: float = 0.01
   source: dict = dataclasses.field(default_factory=dict)
   expert_noise: float = 0.0
+  expert_noise_move: str = 'random'
 
 
-def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.0) -> Policy:
+NOISE_MOVES = ('random', 'forward')
+
+
+def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.0,
+                    expert_noise_move: str = 'random') -> Policy:
   """A baseline by name (`BASELINES`, but not the trained ones: `load_seq2seq`); stop_prob is
   the random baseline's per-step STOP chance, expert_noise the expert's per-step chance of a
   random move instead of its own."""
@@ -101,9 +107,13 @@ def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.
     raise ValueError(f'expert noise must lie in [0, 1], got {expert_noise}')
   if expert_noise and name != 'expert':
     raise ValueError(f'expert noise {expert_noise} applies to the expert baseline only, not {name!r}')
+  if expert_noise_move not in NOISE_MOVES:
+    raise ValueError(f'expert noise move {expert_noise_move!r} unknown; expected one of {NOISE_MOVES}')
   if expert_noise:
-    return Policy(f'expert-noise{expert_noise:g}', name, expert_noise=expert_noise,
-                  source={'baseline': name, 'expert_noise': expert_noise})
+    tag = '' if expert_noise_move == 'random' else f'-{expert_noise_move}'
+    return Policy(f'expert-noise{expert_noise:g}{tag}', name, expert_noise=expert_noise,
+                  expert_noise_move=expert_noise_move,
+                  source={'baseline': name, 'expert_noise': expert_noise, 'expert_noise_move': expert_noise_move})
   return Policy(name, name, stop_prob=stop_prob, source={'baseline': name, 'stop_prob': stop_prob})
 
 
@@ -257,16 +267,21 @@ def _random_prims(keys_B, t, stop_prob: float):
   return jnp.where(u[:, 0] < stop_prob, sim_config.STOP, move)
 
 
-def _noisy(prims, keys_B, t, noise: float):
-  """prims, each replaced w.p. `noise` by a uniform random move (its own key stream)."""
+def _noisy(prims, keys_B, t, noise: float, move: str = 'random'):
+  """prims, each replaced w.p. `noise` by a uniform random move, or by FORWARD with
+  move='forward' (its own key stream)."""
   k = jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, 104_729), t))(keys_B)
   u = jax.vmap(lambda k: jax.random.uniform(k, ()))(k)
-  move = _random_prims(jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys_B), t, 0.0)
-  return jnp.where(u < noise, move, prims)
+  if move == 'forward':
+    other = jnp.full_like(prims, sim_config.FORWARD)
+  else:
+    other = _random_prims(jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys_B), t, 0.0)
+  return jnp.where(u < noise, other, prims)
 
 
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int, noise: float = 0.0):
+def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int, noise: float = 0.0,
+                noise_move: str = 'random'):
   """jit of run(params, scenes_B, episodes_B, agent_state, key, keys_B) -> dict (see `rollout`)."""
   _, step, observe, expert_setup, expert = pipeline._world_fns(scfg)
   T = scfg.max_steps
@@ -293,7 +308,7 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int,
       elif kind == 'expert':
         prim, idx = expert(occ, fields, eps, state.pose, idx)
         if noise:
-          prim = _noisy(prim, keys_B, t, noise)
+          prim = _noisy(prim, keys_B, t, noise, noise_move)
       elif kind == 'forward':
         prim = jnp.full((b,), sim_config.FORWARD, jnp.int32)
       else:
@@ -333,7 +348,8 @@ def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array,
     ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts])
   elif policy.kind == 'seq2seq':
     ast = policy.agent.reset(policy.params, policy.agent.encode(w.texts))
-  fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec), float(policy.expert_noise))
+  fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec),
+                   float(policy.expert_noise), policy.expert_noise_move)
   args = (policy.params, w.scenes, w.episodes, ast, key, keys_B)
   ck = (fn, len(w.texts))
   t0 = time.perf_counter()

@@ -153,6 +153,13 @@ def test_expert_noise():
   assert 0.2 < (got != 0).mean() < 0.4
   np.testing.assert_array_equal(np.asarray(evaluation._noisy(prims[:7], keys[:7], 3, 0.3)), got[:7])
   assert not np.array_equal(np.asarray(evaluation._noisy(prims, keys, 4, 0.3)), got)
+  fwd = np.asarray(evaluation._noisy(prims, keys, 3, 0.3, 'forward'))
+  np.testing.assert_array_equal(fwd != 0, got != 0)  # the same draws, FORWARD instead
+  assert set(np.unique(fwd[fwd != 0])) == {1}
+  assert evaluation.baseline_policy('expert', expert_noise=0.5, expert_noise_move='forward').name == \
+      'expert-noise0.5-forward'
+  with pytest.raises(ValueError, match="noise move 'left' unknown"):
+    evaluation.baseline_policy('expert', expert_noise=0.5, expert_noise_move='left')
   p = evaluation.baseline_policy('expert', expert_noise=0.25)
   assert (p.name, p.kind, p.expert_noise) == ('expert-noise0.25', 'expert', 0.25)
   with pytest.raises(ValueError, match='expert noise must lie in'):
