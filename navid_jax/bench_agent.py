@@ -54,10 +54,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, llm, model, vision
+from navid_jax import actions, llm
 from navid_jax import agent as agent_lib
-from navid_jax.bench_navid import (BENCH_INSTRUCTION, bench_tokenizer, instruction_arrays, param_bytes,
-                                   random_frames, random_navid_params)
+from navid_jax.bench_navid import (BENCH_INSTRUCTION, bench_tokenizer, frame_encoders, instruction_arrays,
+                                   param_bytes, random_frames, random_navid_params)
 from navid_jax.bench_reencode import baseline_fn, time_baseline
 from navid_jax.config import PRESETS, NaVidConfig, override
 
@@ -294,36 +294,30 @@ def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int
   ag = bench.agents['candidates']
   fr = bench.frames[0]
   ids, msk = instruction_arrays(cfg, bench.ins, 1)
+  enc, vit = frame_encoders(cfg)
   t = ag.nh + ag.Ls + ag.Lp + ag.A * ag.Lt
   dt = cfg.compute_dtype
   emb = jax.random.normal(bench.key, (1, t, cfg.llm.width), dt)
-  start = ag.S - t
-  pos = jnp.arange(start, ag.S, dtype=jnp.int32)[None]
-  mask = (jnp.arange(ag.S)[None, None, :] <= pos[:, :, None])
+  pos = jnp.arange(ag.S - t, ag.S, dtype=jnp.int32)[None]
+  mask = jnp.arange(ag.S)[None, None, :] <= pos[:, :, None]
+  llm_pass = jax.jit(lambda p, cache: llm.forward(p['llm'], cfg.llm, emb, pos, mask, cache, pos, dtype=dt,
+                                                  return_logits=False)[2], donate_argnums=1)
+  box = {}
 
-  def llm_pass(p, cache):
-    return llm.forward(p['llm'], cfg.llm, emb, pos, mask, cache, pos, dtype=dt, return_logits=False)[2]
+  def llm_call():  # the cache is donated and handed back, as in act()
+    box['c'] = llm_pass(p, box.get('c') or llm.init_cache(cfg.llm, 1, ag.S, dt))
+    return box['c'].k
 
-  fns = {'part_vision': (jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, dt, final_norm=False)),
-                         lambda: (fr,)),
-         'part_encode_frames': (jax.jit(lambda p, f: model.encode_frames(p, cfg, f, ids, msk)), lambda: (fr,)),
-         'part_llm_pass': (jax.jit(llm_pass, donate_argnums=1), None)}
-  for mode, (fn, inputs) in fns.items():
+  calls = {'part_vision': lambda: vit(p, fr), 'part_encode_frames': lambda: enc(p, fr, ids, msk),
+           'part_llm_pass': llm_call}
+  for mode, call in calls.items():
     row = dict(base, mode=mode, **({'llm_tokens': t} if mode == 'part_llm_pass' else {}))
     try:
-      if inputs is None:  # the cache is donated and handed back, as in act()
-        box = {'c': llm.init_cache(cfg.llm, 1, ag.S, dt)}
-        def call():
-          box['c'] = fn(p, box['c'])
-          return box['c'].k
-        row.update(bench_model.time_fn(call, iters, warmup, jax.block_until_ready))
-        del box
-      else:
-        x = inputs()
-        row.update(bench_model.time_fn(lambda: fn(p, *x), iters, warmup, jax.block_until_ready))
+      row.update(bench_model.time_fn(call, iters, warmup, jax.block_until_ready))
     except Exception as e:  # noqa: BLE001
       row = _error(row, e)
     rows.append(row)
+  box.clear()
 
 
 def throughput_section(args, rows: Recorder) -> None:

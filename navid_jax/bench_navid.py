@@ -116,6 +116,14 @@ def random_frames(seed: int, shape: tuple[int, ...]) -> jax.Array:
   return jnp.asarray(np.random.default_rng(seed).integers(0, 256, shape, np.uint8))
 
 
+def frame_encoders(cfg: NaVidConfig):
+  """jits of (params, frames, ids, mask) -> `model.encode_frames` (ViT, Q-Former/context
+  token, pooling, projector) and of (params, frames) -> the ViT alone (un-normed patches)."""
+  enc = jax.jit(lambda p, f, i, m: model.encode_frames(p, cfg, f, i, m))
+  vit = jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, cfg.compute_dtype, final_norm=False))
+  return enc, vit
+
+
 def _device() -> str:
   d = jax.devices()[0]
   return f'{d.platform}:{d.device_kind}'
@@ -140,8 +148,7 @@ def bench_navid(cfg: NaVidConfig, name: str, batch: int = 1, iters: int = 10, wa
   ids, msk = instruction_arrays(cfg, ins, batch)
   frames = random_frames(1, (batch, s, s, 3))
   for impl in attention:
-    enc = jax.jit(lambda p, f, i, m: model.encode_frames(p, cfg, f, i, m))
-    vit = jax.jit(lambda p, f: vision.encode(p['vision'], cfg.vision, f, cfg.compute_dtype, final_norm=False))
+    enc, vit = frame_encoders(cfg)
     with layers.attention_choice(impl):  # traced on the first (untimed) call
       q = jax.ShapeDtypeStruct((batch, cfg.vision.num_patches + 1, cfg.vision.heads,
                                 cfg.vision.width // cfg.vision.heads), cfg.compute_dtype)
