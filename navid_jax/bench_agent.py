@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, llm
+from navid_jax import actions, llm, profiling
 from navid_jax import agent as agent_lib
 from navid_jax.bench_navid import (BENCH_INSTRUCTION, bench_tokenizer, frame_encoders, instruction_arrays,
                                    param_bytes, random_frames, random_navid_params)
@@ -253,7 +253,7 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   floor = rows.header['floor']
   base = dict(section='latency', preset=args.preset, batch=1, dtype=cfg.dtype)
   if getattr(args, 'parts', False):
-    parts_rows(bench, base, rows, args.iters, args.warmup)
+    parts_rows(bench, base, rows, args.iters, args.warmup, getattr(args, 'profile', False))
   ours = [m for m in ('greedy', 'greedy_in_tree', 'candidates') if m in args.modes]
   state = bench.reset(1) if ours else None
   done = 0
@@ -285,11 +285,13 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   del state
 
 
-def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int) -> None:
+def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int,
+               profile: bool = False) -> None:
   """Where a query step's time goes, at B = 1: one frame through the vision tower alone and
   through the whole frame encoder (ViT, Q-Former, pooling, projector); and the LLM pass
   alone over as many tokens as (b)'s query (append + suffix + candidates) into a cache of
-  the agent's S slots (causal mask over the cache: the same matmul and attention sizes)."""
+  the agent's S slots (causal mask over the cache: the same matmul and attention sizes).
+  With `profile`, each part's row also gets its kernel table (navid_jax.profiling)."""
   cfg, p = bench.cfg, bench.params
   ag = bench.agents['candidates']
   fr = bench.frames[0]
@@ -314,6 +316,8 @@ def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int
     row = dict(base, mode=mode, **({'llm_tokens': t} if mode == 'part_llm_pass' else {}))
     try:
       row.update(bench_model.time_fn(call, iters, warmup, jax.block_until_ready))
+      if profile:
+        row.update(profiling.profiled(mode, call, iters))
     except Exception as e:  # noqa: BLE001
       row = _error(row, e)
     rows.append(row)
@@ -453,6 +457,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                        'benchmark instruction rounded up to 16')
   ap.add_argument('--parts', action='store_true',
                   help='also time the vision tower and the whole frame encoder alone (B = 1)')
+  ap.add_argument('--profile', action='store_true',
+                  help="with --parts: each part's kernel table from JAX's profiler (the largest "
+                       'kernels, their share of the device time, events per call)')
   ap.add_argument('--iters', type=int, default=10)
   ap.add_argument('--warmup', type=int, default=2)
   ap.add_argument('--bandwidth', type=float, default=3.0e12, help='memory bandwidth for the floor, B/s')

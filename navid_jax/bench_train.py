@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, model, sequence, train_state
+from navid_jax import actions, model, profiling, sequence, train_state
 from navid_jax.bench_model import time_fn
 from navid_jax.config import PRESETS, SPECIAL_TOKENS, NaVidConfig, override
 
@@ -322,7 +322,16 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     dens = mask_density(batch.meta, cfg.history_capacity)
     tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
     fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens)
-    rows.append(_emit(_row(base, dict(stats, mask_density=dens), tm, fl, peak, met)))
+    row = _row(base, dict(stats, mask_density=dens), tm, fl, peak, met)
+    if getattr(args, 'profile', False):
+      box = {'state': state}
+
+      def one_step():
+        box['state'], m = step(box['state'], batch)
+        return m
+      row.update(profiling.profiled(f'{name} packed step', one_step, args.iters))
+      state = box.pop('state')
+    rows.append(_emit(row))
     del batch
   except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
     rows.append(_emit(_error_row(base, e)))
@@ -416,6 +425,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--buckets', type=int, default=4, help='per-sample length buckets (compiles)')
   ap.add_argument('--no-per-sample', dest='per_sample', action='store_false',
                   help='the packed row (and its MFU) alone, without the per-sample baseline')
+  ap.add_argument('--profile', action='store_true',
+                  help="the packed step's kernel table from JAX's profiler (largest kernels first)")
   ap.add_argument('--pad-multiple', type=int, default=64)
   ap.add_argument('--iters', type=int, default=10)
   ap.add_argument('--warmup', type=int, default=2)

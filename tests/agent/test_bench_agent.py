@@ -19,7 +19,7 @@ def result(tmp_path_factory):
   """One run: latency at h = 3 (all three modes), throughput at B = 1 (shares the latency
   section's compiled step), 2-step scans."""
   out = tmp_path_factory.mktemp('bench') / 'bench_agent.json'
-  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--parts', '--out', str(out)])
+  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--parts', '--profile', '--out', str(out)])
   (bench,) = bench_agent._BENCHES.values()  # the run's model and compiled steps
   return res, json.loads(out.read_text()), bench
 
@@ -32,6 +32,11 @@ def test_every_configuration_timed(result):
   parts = {r['mode']: r for r in rows if r['mode'].startswith('part_')}
   assert set(parts) == {'part_vision', 'part_encode_frames', 'part_llm_pass'}
   assert parts['part_llm_pass']['llm_tokens'] == saved['floor']['ours']['candidates']['llm_tokens']
+  for r in parts.values():  # --profile: each part's kernel table, largest first
+    k = r['kernels']
+    assert k['busy_us_per_iter'] > 0 and k['kernels'], r['mode']
+    us = [x['us_per_iter'] for x in k['kernels']]
+    assert us == sorted(us, reverse=True) and 0 < sum(x['share'] for x in k['kernels']) <= 1.0001
   assert lat == {('ours_greedy', 3), ('ours_greedy_in_tree', 3), ('ours_candidates', 3), ('baseline_greedy', 3)}
   # Random weights: greedy's answer is free text (the fallback decoded it), and the
   # in-tree row, with the fallback off, has no valid answer.
@@ -145,3 +150,20 @@ def test_baseline_decodes_what_the_greedy_agent_decodes(tiny_bench):
   action, answer = b.baseline(b.params, episode, ids, msk, meta)
   np.testing.assert_array_equal(np.asarray(answer), np.asarray(info.answer))
   assert int(action[0]) == int(np.where(info.invalid, -1, info.action)[0])
+
+
+def test_kernel_table_counts_a_known_call():
+  """The profiler's table sees the calls: the largest event of a jitted matmul runs in
+  every one of them; bad input is refused."""
+  from navid_jax import profiling
+  f = jax.jit(lambda x: jnp.tanh(x @ x).sum())
+  x = jnp.ones((128, 128))
+  f(x).block_until_ready()
+  t = profiling.kernel_table(lambda: f(x), iters=3)
+  assert t['iters'] == 3 and t['busy_us_per_iter'] > 0
+  assert t['kernels'][0]['calls_per_iter'] >= 1  # the largest (the matmul's) runs in every call
+  assert 'us/call' in profiling.format_table('f', t)
+  with pytest.raises(ValueError, match='iters must be >= 1, got 0'):
+    profiling.kernel_table(lambda: f(x), iters=0)
+  with pytest.raises(FileNotFoundError, match='xplane'):
+    profiling.read_events('/nonexistent-trace-dir')

@@ -109,6 +109,15 @@ def test_packed_alone(stub_step, tmp_path):
   assert res['summary']['tiny']['speedup'] is None
 
 
+def test_packed_profiled(stub_step, tmp_path):
+  """--profile: the packed row carries a kernel table made from --iters more steps."""
+  res = bench_train.main(SMALL + ['--no-per-sample', '--profile', '--out', str(tmp_path / 'bt.json')])
+  (row,) = res['rows']
+  k = row['kernels']
+  assert k['iters'] == row['iters'] and k['busy_us_per_iter'] >= 0 and isinstance(k['kernels'], list)
+  assert len(stub_step) == 2  # --warmup 0, --iters 1: one timed step, then one profiled
+
+
 def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
   def boom(*a, **k):
     raise MemoryError('RESOURCE_EXHAUSTED: fake OOM')
