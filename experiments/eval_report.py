@@ -25,19 +25,43 @@ COLUMNS = (('TL', 'tl', 1), ('NE', 'ne', 1), ('OS', 'oracle_success', 100), ('SR
 
 def markdown_table(results: dict) -> str:
   """One markdown table: a row per split and radius (TL, NE in m; the rest in %)."""
-  head = '| split | radius (m) | episodes | ' + ' | '.join(c[0] for c in COLUMNS) + ' | valid actions (%) | s/step |'
+  head = ('| split | radius (m) | episodes | ' + ' | '.join(c[0] for c in COLUMNS)
+          + ' | SR 95% CI | valid actions (%) | s/step |')
   lines = [f'# {results["policy"]} ({results["kind"]}), seed {results["seed"]}, step cap {results["max_steps"]}',
            '', head, '|' + ' --- |' * (head.count('|') - 1)]
   for s, summ in results['splits'].items():
     for r, a in summ['radius'].items():
       cells = [f'{a[k] * f:.2f}' if f == 1 else f'{a[k] * f:.1f}' for _, k, f in COLUMNS]
-      lines.append(f'| {s} | {r} | {a["episodes"]} | ' + ' | '.join(cells)
+      lines.append(f'| {s} | {r} | {a["episodes"]} | ' + ' | '.join(cells) + f' | {_ci(a.get("success_ci95"))}'
                    + f' | {100 * summ["valid_action_share"]:.1f} | {summ["sec_per_episode_step"]:.2e} |')
+  lines += _length_section(results)
   lines += ['', 's/step: wall time of the compiled batched rollout / (step cap x episodes), '
             'compile excluded; valid actions: share of agent answers that parse (greedy decoding; '
             '100% by construction for candidate scoring and the baselines).']
   lines += summaries_lib.markdown_section(results)
   return '\n'.join(lines) + '\n'
+
+
+def _ci(ci) -> str:
+  return '-' if not ci or ci[0] != ci[0] else f'[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]'
+
+
+def _length_section(results: dict) -> list[str]:
+  """SR by the start -> goal geodesic at the first radius (the paper's long-horizon view)."""
+  splits = {s: summ['by_length'] for s, summ in results['splits'].items() if summ.get('by_length')}
+  if not splits:
+    return []
+  r = next(iter(next(iter(splits.values()))))
+  bins = splits[next(iter(splits))][r]
+  name = lambda b: f'{b["lo"]:g}-{b["hi"]:g} m' if b['hi'] < 1e9 else f'>= {b["lo"]:g} m'
+  head = f'| split (radius {r} m) | ' + ' | '.join(name(b) for b in bins) + ' |'
+  lines = ['', f'SR (%) by start-goal geodesic, [95% Wilson interval] (episodes):', '', head,
+           '|' + ' --- |' * (head.count('|') - 1)]
+  for s, per in splits.items():
+    cells = [f'{100 * b["success"]:.1f} {_ci(b["success_ci95"])} ({b["episodes"]})' if b['episodes'] else '- (0)'
+             for b in per[r]]
+    lines.append(f'| {s} | ' + ' | '.join(cells) + ' |')
+  return lines
 
 
 def _gif(frames_THW3: np.ndarray, instruction: str, labels: list[str], path: str) -> None:

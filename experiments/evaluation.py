@@ -441,6 +441,24 @@ def step_labels(policy: Policy, out: dict, b: int) -> list[str]:
   return labels
 
 
+LENGTH_BINS_M = (0.0, 4.0, 6.0, 8.0, 10.0, 1e9)  # reference (geodesic) start -> goal, metres
+
+
+def by_length(recs: list[dict], radius: str, edges=LENGTH_BINS_M) -> list[dict]:
+  """SR by the episode's start -> goal geodesic (the paper's long-horizon figure): one entry
+  per bin [lo, hi) with its episode count, SR and 95% Wilson interval; sampler failures
+  (`error`) left out, empty bins kept (episodes 0, SR and interval None)."""
+  if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+    raise ValueError(f'length bin edges must be >= 2 increasing values, got {edges}')
+  out = []
+  for lo, hi in zip(edges, edges[1:]):
+    sel = [r for r in recs if not r['error'] and lo <= r['geodesic'] < hi]
+    k = sum(bool(r['metrics'][radius]['success'] > 0.5) for r in sel)
+    out.append(dict(lo=lo, hi=hi, episodes=len(sel), success=k / len(sel) if sel else None,
+                    success_ci95=list(metrics_lib.wilson_interval(k, len(sel))) if sel else None))
+  return out
+
+
 def summarize(policy: Policy, res: dict) -> dict:
   """Per-split summary: sim.metrics.aggregate at each radius, valid-action share, timing."""
   recs = res['records']
@@ -452,7 +470,7 @@ def summarize(policy: Policy, res: dict) -> dict:
   ok = ~np.asarray([r['error'] for r in recs], bool)   # episodes the sampler could not build
   return dict(radius={r: metrics_lib.aggregate({k: v[ok] for k, v in m.items()}) for r, m in res['metrics'].items()},
               sampler_failures=int((~ok).sum()), valid_action_share=share, queries=queries, invalid_actions=invalid,
-              one_pass_share=one_pass,
+              one_pass_share=one_pass, by_length={r: by_length(recs, r) for r in res['metrics']},
               mean_steps=float(np.mean([r['steps'] for r in recs])), **res['timing'])
 
 

@@ -148,7 +148,21 @@ def aggregate(per_episode: dict) -> dict:
     out[k] = float(np.mean(m[k][valid])) if valid.any() else float('nan')
   out['episodes'] = int(valid.size)
   out['invalid'] = int((~valid).sum())
+  out['success_ci95'] = list(wilson_interval(int(np.sum(m['success'] > 0.5)), int(m['success'].size)))
   return out
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+  """Wilson score interval of a success rate k/n (95% by default) as fractions; (nan, nan)
+  for n = 0. Unlike the normal approximation it stays inside [0, 1] at k = 0 or k = n."""
+  if n < 0 or not 0 <= k <= n:
+    raise ValueError(f'need 0 <= k <= n, got k={k}, n={n}')
+  if n == 0:
+    return float('nan'), float('nan')
+  p, z2 = k / n, z * z
+  centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+  half = z * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+  return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
 def batch_metrics(fields_BYX, xy_BT2, length_B, stopped_B, start_B2, waypoints_BW2, n_waypoints_B,

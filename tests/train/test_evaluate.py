@@ -78,7 +78,8 @@ def test_sampler_failures_left_out(forward_run):
   pipeline.worlds skips invalid samples, so a real run has none."""
   out, results = forward_run
   assert all(summ['sampler_failures'] == 0 for summ in results['splits'].values())
-  rec = lambda e, q, i: dict(error=e, queries=q, invalid_actions=i, steps=T)
+  rec = lambda e, q, i: dict(error=e, queries=q, invalid_actions=i, steps=T, geodesic=5.0,
+                            metrics={'1.0': {'success': 1.0}})
   m = dict(success=np.array([1.0, 0.0]), oracle_success=np.array([1.0, 0.0]), spl=np.array([0.5, 0.0]),
            ne=np.array([0.5, np.inf]), tl=np.array([3.0, 0.0]), ndtw=np.array([0.8, 0.1]),
            sdtw=np.array([0.8, 0.0]), valid=np.array([True, True]))
@@ -87,8 +88,22 @@ def test_sampler_failures_left_out(forward_run):
   assert summ['sampler_failures'] == 1 and summ['radius']['1.0']['episodes'] == 1
   assert summ['radius']['1.0']['ne'] == 0.5 and summ['radius']['1.0']['success'] == 1.0
   assert summ['valid_action_share'] == 0.75
+  bins = summ['by_length']['1.0']
+  assert [b['episodes'] for b in bins] == [0, 1, 0, 0, 0] and bins[1]['success'] == 1.0  # the failure left out
   res['records'][0]['one_pass_queries'] = 3  # greedy: 3 of the 4 answers were in the candidate tree
   assert evaluation.summarize(evaluation.Policy('a', 'agent'), res)['one_pass_share'] == 0.75
+
+
+def test_sr_by_length_bins():
+  """Bins are [lo, hi) on the start -> goal geodesic; each carries its SR and Wilson interval."""
+  rec = lambda g, ok, err=False: dict(error=err, geodesic=g, metrics={'1.0': {'success': float(ok)}})
+  recs = [rec(3.9, 1), rec(4.0, 0), rec(5.9, 1), rec(12.0, 0), rec(12.5, 1), rec(7.0, 1, err=True)]
+  bins = evaluation.by_length(recs, '1.0')
+  assert [(b['lo'], b['episodes']) for b in bins] == [(0.0, 1), (4.0, 2), (6.0, 0), (8.0, 0), (10.0, 2)]
+  assert bins[1]['success'] == 0.5 and bins[4]['success'] == 0.5 and bins[2]['success'] is None
+  assert bins[1]['success_ci95'] == pytest.approx(list(metrics.wilson_interval(1, 2)))
+  with pytest.raises(ValueError, match='increasing'):
+    evaluation.by_length(recs, '1.0', edges=(0.0, 5.0, 5.0))
 
 
 def test_outputs_written(forward_run):
@@ -100,7 +115,10 @@ def test_outputs_written(forward_run):
   for s in ('val_seen', 'val_unseen'):
     for r in ('1.0', '3.0'):
       assert f'| {s} | {r} |' in md
-  assert all(c in md for c in ('TL', 'NE', 'OS', 'SR', 'SPL', 'nDTW', 'SDTW'))
+  assert all(c in md for c in ('TL', 'NE', 'OS', 'SR', 'SPL', 'nDTW', 'SDTW', 'SR 95% CI'))
+  assert 'SR (%) by start-goal geodesic' in md and '| val_unseen | ' in md.split('by start-goal geodesic')[1]
+  for summ in results['splits'].values():  # every episode in exactly one length bin
+    assert sum(b['episodes'] for b in summ['by_length']['1.0']) == summ['radius']['1.0']['episodes']
   recs = [json.loads(l) for l in open(os.path.join(out, 'episodes.jsonl'))]
   assert len(recs) == 2 * N
   r0 = recs[0]

@@ -156,3 +156,19 @@ def test_ne_without_a_finite_geodesic_falls_back_to_the_straight_line():
   assert math.isinf(float(EM(xy, geo, 3, True, 4.0, ref, 2, success_radius=1.0)['ne']))
   near = EM(xy, geo, 3, True, 4.0, ref, 2, success_radius=1.0, goal_xy=jnp.asarray([2.5, 0.0]))
   assert float(near['ne']) == pytest.approx(0.5) and float(near['success']) == 0.0  # behind a wall
+
+
+def test_wilson_interval():
+  """Against hand-worked values (z = 1.96): 0/10 -> [0, 0.2775]; 5/10 -> [0.2366, 0.7634];
+  6/500 -> [0.0055, 0.0260] (RESULTS.md's 1.2% row)."""
+  assert metrics.wilson_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-4)
+  assert metrics.wilson_interval(5, 10) == pytest.approx((0.23659, 0.76341), abs=1e-4)
+  assert metrics.wilson_interval(6, 500) == pytest.approx((0.00551, 0.02597), abs=1e-4)
+  assert metrics.wilson_interval(10, 10)[1] == pytest.approx(1.0)
+  assert all(np.isnan(metrics.wilson_interval(0, 0)))
+  with pytest.raises(ValueError, match='k=3, n=2'):
+    metrics.wilson_interval(3, 2)
+  a = metrics.aggregate(dict(success=np.array([1.0, 0.0, 0.0, 1.0]), oracle_success=np.ones(4), spl=np.ones(4),
+                             ndtw=np.ones(4), sdtw=np.ones(4), ne=np.ones(4), tl=np.ones(4),
+                             valid=np.ones(4, bool)))
+  assert a['success_ci95'] == pytest.approx(list(metrics.wilson_interval(2, 4)))
