@@ -4,6 +4,7 @@ top-down map per shown episode), each file written atomically."""
 from __future__ import annotations
 
 import json
+import math
 import os
 from typing import Callable
 
@@ -43,7 +44,7 @@ def markdown_table(results: dict) -> str:
 
 
 def _ci(ci) -> str:
-  return '-' if not ci or ci[0] != ci[0] else f'[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]'
+  return '-' if not ci or math.isnan(ci[0]) else f'[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]'
 
 
 def _length_section(results: dict) -> list[str]:
@@ -51,11 +52,11 @@ def _length_section(results: dict) -> list[str]:
   splits = {s: summ['by_length'] for s, summ in results['splits'].items() if summ.get('by_length')}
   if not splits:
     return []
-  r = next(iter(next(iter(splits.values()))))
-  bins = splits[next(iter(splits))][r]
-  name = lambda b: f'{b["lo"]:g}-{b["hi"]:g} m' if b['hi'] < 1e9 else f'>= {b["lo"]:g} m'
-  head = f'| split (radius {r} m) | ' + ' | '.join(name(b) for b in bins) + ' |'
-  lines = ['', f'SR (%) by start-goal geodesic, [95% Wilson interval] (episodes):', '', head,
+  first = next(iter(splits.values()))
+  r = next(iter(first))
+  name = lambda b: f'{b["lo"]:g}-{b["hi"]:g} m' if b['hi'] is not None else f'>= {b["lo"]:g} m'
+  head = f'| split (radius {r} m) | ' + ' | '.join(name(b) for b in first[r]) + ' |'
+  lines = ['', 'SR (%) by start-goal geodesic, [95% Wilson interval] (episodes):', '', head,
            '|' + ' --- |' * (head.count('|') - 1)]
   for s, per in splits.items():
     cells = [f'{100 * b["success"]:.1f} {_ci(b["success_ci95"])} ({b["episodes"]})' if b['episodes'] else '- (0)'

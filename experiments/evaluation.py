@@ -441,22 +441,15 @@ def step_labels(policy: Policy, out: dict, b: int) -> list[str]:
   return labels
 
 
-LENGTH_BINS_M = (0.0, 4.0, 6.0, 8.0, 10.0, 1e9)  # reference (geodesic) start -> goal, metres
+LENGTH_BINS_M = (0.0, 4.0, 6.0, 8.0, 10.0, float('inf'))  # start -> goal geodesic, metres
 
 
 def by_length(recs: list[dict], radius: str, edges=LENGTH_BINS_M) -> list[dict]:
-  """SR by the episode's start -> goal geodesic (the paper's long-horizon figure): one entry
-  per bin [lo, hi) with its episode count, SR and 95% Wilson interval; sampler failures
-  (`error`) left out, empty bins kept (episodes 0, SR and interval None)."""
-  if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
-    raise ValueError(f'length bin edges must be >= 2 increasing values, got {edges}')
-  out = []
-  for lo, hi in zip(edges, edges[1:]):
-    sel = [r for r in recs if not r['error'] and lo <= r['geodesic'] < hi]
-    k = sum(bool(r['metrics'][radius]['success'] > 0.5) for r in sel)
-    out.append(dict(lo=lo, hi=hi, episodes=len(sel), success=k / len(sel) if sel else None,
-                    success_ci95=list(metrics_lib.wilson_interval(k, len(sel))) if sel else None))
-  return out
+  """SR by the episode's start -> goal geodesic (the paper's long-horizon figure):
+  `sim.metrics.success_by_bins` over the records, sampler failures (`error`) left out."""
+  recs = [r for r in recs if not r['error']]
+  return metrics_lib.success_by_bins([r['geodesic'] for r in recs],
+                                     [r['metrics'][radius]['success'] for r in recs], edges)
 
 
 def summarize(policy: Policy, res: dict) -> dict:

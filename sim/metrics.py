@@ -165,6 +165,23 @@ def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
   return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
+def success_by_bins(values, success, edges) -> list[dict]:
+  """SR in bins [lo, hi) of a per-episode value (e.g. the start -> goal geodesic): one dict
+  per bin with lo, hi (None for an infinite last edge, so it stays valid JSON), the episode
+  count, SR and its 95% Wilson interval (both None for an empty bin)."""
+  edges = [float(e) for e in edges]
+  if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+    raise ValueError(f'bin edges must be >= 2 increasing values, got {edges}')
+  v, ok = np.asarray(values, np.float64), np.asarray(success) > 0.5
+  out = []
+  for lo, hi in zip(edges, edges[1:]):
+    sel = (v >= lo) & (v < hi)
+    n, k = int(sel.sum()), int((ok & sel).sum())
+    out.append(dict(lo=lo, hi=None if np.isinf(hi) else hi, episodes=n, success=k / n if n else None,
+                    success_ci95=list(wilson_interval(k, n)) if n else None))
+  return out
+
+
 def batch_metrics(fields_BYX, xy_BT2, length_B, stopped_B, start_B2, waypoints_BW2, n_waypoints_B,
                   d0_B, cfg: SimConfig, radii=(1.0, 3.0)) -> dict:
   """trajectory_metrics vmapped over B episodes for each success radius ->

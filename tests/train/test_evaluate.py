@@ -102,6 +102,7 @@ def test_sr_by_length_bins():
   assert [(b['lo'], b['episodes']) for b in bins] == [(0.0, 1), (4.0, 2), (6.0, 0), (8.0, 0), (10.0, 2)]
   assert bins[1]['success'] == 0.5 and bins[4]['success'] == 0.5 and bins[2]['success'] is None
   assert bins[1]['success_ci95'] == pytest.approx(list(metrics.wilson_interval(1, 2)))
+  assert bins[-1]['hi'] is None and json.loads(json.dumps(bins)) == bins  # open last bin, valid JSON
   with pytest.raises(ValueError, match='increasing'):
     evaluation.by_length(recs, '1.0', edges=(0.0, 5.0, 5.0))
 
