@@ -56,8 +56,8 @@ def _describe_fn(cfg: NaVidConfig, max_answer: int, eos: int, pad: int, vocab: i
   """jit of run(params, meta, frames, ids, msk, a0) -> greedy answer ids i32[B,max_answer]."""
   dt, c = cfg.compute_dtype, cfg.history_capacity
 
-  def run(params, meta, frames, ids, msk, a0):
-    hist, cur = model.encode_episode(params, cfg, frames, ids, msk)
+  def run(params, meta, frames, ids, msk, a0, prev):
+    hist, cur = model.encode_episode(params, cfg, frames, ids, msk, prev)
     emb = model.sequence_embeds(params, cfg, meta, hist, cur)
     b, n = meta.ids.shape
     write = jnp.where(meta.kind != sequence.PAD, jnp.arange(n)[None], -1)
@@ -84,12 +84,13 @@ def _describe_fn(cfg: NaVidConfig, max_answer: int, eos: int, pad: int, vocab: i
 
 
 def describe_trajectories(params, cfg: NaVidConfig, tok, frames_BFHW3: np.ndarray, lengths_B,
-                          max_answer: int | None = None, qformer_text: str = sequence.REASON_PROMPT
-                          ) -> tuple[list[str], np.ndarray]:
+                          max_answer: int | None = None, qformer_text: str = sequence.REASON_PROMPT,
+                          primitives_BF: np.ndarray | None = None) -> tuple[list[str], np.ndarray]:
   """The NaVid model's instruction for each trajectory (frames uint8 [B,F,H,W,3], the first
   lengths[b] real): greedy decoding under REASON_PROMPT with a KV cache, at most max_answer
   tokens (default 4 x max_answer_len, where training cuts its answers). The Q-Former reads
   `qformer_text` (the prompt: the reference instruction is what is to be written).
+  primitives_BF (the executed primitives) are needed with cfg.prev_action.
   Returns (texts, answer ids i32[B,max_answer], pad after </s>)."""
   tp = sequence.Template.build(tok, cfg)
   la = int(max_answer or 4 * cfg.max_answer_len)
@@ -103,7 +104,10 @@ def describe_trajectories(params, cfg: NaVidConfig, tok, frames_BFHW3: np.ndarra
   ids[:, :len(ins)] = ins
   msk = np.arange(cfg.max_instruction_len)[None].repeat(b, 0) < len(ins)
   fn = _describe_fn(cfg, la, tp.eos_id, tp.pad_id, tok.vocab_size)
-  toks = np.asarray(fn(params, jax.tree.map(jnp.asarray, meta), jnp.asarray(frames), ids, msk, a0))
+  if cfg.prev_action and primitives_BF is None:
+    raise ValueError('model.prev_action=True: describe_trajectories needs primitives_BF')
+  prev = None if not cfg.prev_action else jnp.asarray(model.prev_primitives(primitives_BF))
+  toks = np.asarray(fn(params, jax.tree.map(jnp.asarray, meta), jnp.asarray(frames), ids, msk, a0, prev))
   texts = []
   for row in toks.tolist():
     texts.append(tok.decode(agent_lib.until_eos(row, tp.eos_id)).strip())
@@ -140,7 +144,8 @@ def trajectory_summaries(policy: evaluation.Policy, split: str, n: int, scfg: Si
   w = pipeline.worlds(split, list(range(n)), scfg, seed)
   d = pipeline.collect_oracle(w, scfg)
   ag = policy.agent
-  texts, _ = describe_trajectories(policy.params, ag.cfg, ag.tok, d['frames'], d['lengths'])
+  texts, _ = describe_trajectories(policy.params, ag.cfg, ag.tok, d['frames'], d['lengths'],
+                                   primitives_BF=d['primitives'])
   s_np, e_np = jax.device_get((w.scenes, w.episodes))
   entries = []
   for b in range(n):

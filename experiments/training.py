@@ -287,18 +287,23 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None) -> tuple[model.Batc
   pack (`pipeline.make_packs`), its frames padded to f_pad, the instructions padded."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
-  metas, frames = [], []
+  metas, frames, prev = [], [], []
   for traj, _, br in rows:
     metas.append(pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)
+    pv = np.full((f_pad,), -1, np.int32)  # frames past the trajectory: never referenced
+    n = min(len(traj['frames']), f_pad)
+    pv[:n] = model.prev_primitives(traj['primitives'][:n])
+    prev.append(pv)
   iid = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
   msk = np.zeros_like(iid, bool)
   for b, (_, r, _) in enumerate(rows):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
   meta = sequence.stack(metas)
-  return model.Batch(meta, np.stack(frames), iid, msk), int(np.sum(meta.kind != sequence.PAD))
+  return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if cfg.prev_action else None),
+          int(np.sum(meta.kind != sequence.PAD)))
 
 
 # ---- evaluation ------------------------------------------------------------------------

@@ -64,6 +64,8 @@ class AgentState(NamedTuple):
   instr_mask: jax.Array     # bool[B,Lq]
   sfx: TokenMeta            # the episode's query suffix at frame 0, [B,Ls]
   sfx_last: jax.Array       # i32[B] index of the suffix's last real token
+  prev: jax.Array           # i32[B] primitive executed before the next frame (-1 at the
+                            #   start; the frame's prev input with cfg.prev_action)
 
 
 class Info(NamedTuple):
@@ -208,7 +210,7 @@ class Agent:
     m = cfg.actions.max_primitives
     zb = jnp.zeros((b,), jnp.int32)
     return AgentState(cache, slots, zb, jnp.full((b, m), -1, jnp.int32), zb, zb,
-                      jnp.zeros((b,), bool), ids, msk, sfx, last)
+                      jnp.zeros((b,), bool), ids, msk, sfx, last, zb - 1)
 
   # ---- one LLM pass over new tokens, written into the cache ---------------------------
 
@@ -246,7 +248,8 @@ class Agent:
                        f'vision.image_size), got shape {tuple(frame_BHW3.shape)}')
     if frame_BHW3.dtype != jnp.uint8:
       raise ValueError(f'frame must be uint8 RGB, got dtype {frame_BHW3.dtype}')
-    hist_BND, cur_BND = model.encode_frames(params, cfg, frame_BHW3, state.instr_ids, state.instr_mask)
+    hist_BND, cur_BND = model.encode_frames(params, cfg, frame_BHW3, state.instr_ids, state.instr_mask,
+                                            state.prev)
     live = ~state.done
     need = live & (state.qlen == 0)
     kq, _ = jax.random.split(key)
@@ -287,7 +290,7 @@ class Agent:
     qlen = jnp.where(live, jnp.maximum(qlen - 1, 0), qlen)
     done = state.done | (live & (prim == 0))
     new = state._replace(cache=cache, slots=slots, t=t + live, queue=queue, qlen=qlen,
-                         steps=state.steps + live, done=done)
+                         steps=state.steps + live, done=done, prev=jnp.where(live, prim, state.prev))
     scores = jnp.where(need[:, None], scores, 0.0)
     return new, prim, Info(need, action, logits, answer, invalid, scores, one_pass & need)
 

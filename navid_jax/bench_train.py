@@ -197,6 +197,8 @@ def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames:
                mask_density: float = 1.0) -> dict[str, float]:
   """Model FLOPs of one training step (forward + backward) by part; see the module doc."""
   c, v = cfg.llm, cfg.vision
+  if v.stem != 'patch':
+    raise ValueError(f"step_flops counts the patch stem only (vision.stem='patch'), got {v.stem!r}")
   tv = v.num_patches + 1
   llm = 6.0 * counts['llm'] * b * t
   attn = 12.0 * c.depth * b * t * t * c.width

@@ -29,8 +29,19 @@ class VisionConfig:
   # one block and loops; `depth` unrolls the tower (longer compile, no per-block loop
   # overhead: what a batch-1 agent step on a GPU wants). Same parameters and results.
   scan_unroll: int = 1
+  # How pixels become patch tokens. 'patch': one linear map per patch (EVA-CLIP's conv with
+  # stride = kernel = patch_size; what real weights need). 'conv': log2(patch_size) 3x3
+  # stride-2 conv layers with GELU, then a linear map to `width` (Xiao et al. 2021, "Early
+  # convolutions help transformers see better"): the convolutional inductive bias for a
+  # tower trained from scratch. Same token grid and everything after it.
+  stem: str = 'patch'
 
   def __post_init__(self):
+    if self.stem not in ('patch', 'conv'):
+      raise ValueError(f"vision stem={self.stem!r} must be 'patch' or 'conv'")
+    if self.stem == 'conv' and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
+      raise ValueError(f"vision stem='conv' needs patch_size a power of two >= 2 (one stride-2 "
+                       f"conv per halving), got patch_size={self.patch_size}")
     if self.scan_unroll < 1:
       raise ValueError(f'vision scan_unroll={self.scan_unroll} must be >= 1 (1 = a loop over blocks)')
     if self.image_size % self.patch_size:
@@ -45,6 +56,13 @@ class VisionConfig:
   @property
   def num_patches(self) -> int:
     return self.grid * self.grid
+
+  @property
+  def stem_channels(self) -> tuple[int, ...]:
+    """Output channels of the 'conv' stem's stride-2 layers (doubling, ending at width/2,
+    at least 16), e.g. width 256, patch 8 -> (32, 64, 128)."""
+    n = self.patch_size.bit_length() - 1
+    return tuple(max(16, self.width >> (n - i)) for i in range(n))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +134,10 @@ class NaVidConfig:
   use_image_sep: bool = False    # public code: <IMG_SEP> between history frames
   use_nav_token: bool = True     # ablation: no <NAV>
   use_his_obs_tokens: bool = True  # ablation: no <HIS></HIS><OBS></OBS>
+  # Not in NaVid: add a learned embedding of the primitive executed just before each frame
+  # (stop / forward / left / right, or none at frame 0) to that frame's tokens: VLN-CE
+  # Seq2Seq's previous-action input, which NaVid leaves to the video.
+  prev_action: bool = False
   history_capacity: int = 64     # frames kept in the history window (ring buffer)
   max_instruction_len: int = 96  # tokens; longer instructions keep their end
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>

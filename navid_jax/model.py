@@ -4,7 +4,9 @@ Axis legend: B batch, F frames, P patches, Dv vision width, D LLM width, L instr
 tokens, T sequence tokens, V vocab, Nh / Nc tokens per history / current frame.
 
 Parameters: {'vision', 'qformer', 'context', 'projector', 'llm'} ('qformer' and
-'context' only with cfg.use_context_token). Per frame:
+'context' only with cfg.use_context_token; 'prev_action' {'embedding' [5, D]} only with
+cfg.prev_action, whose row 1 + p is added to every token of a frame that primitive p led
+to, row 0 at an episode's first frame). Per frame:
   patches X = ViT(frame)                                        [P, Dv]  (un-normed)
   context token = P_Q(mean_m softmax(Q K(X)^T) X), Q = QFormer(ln(X), instruction)  [1, D]
   history tokens = [ctx] + proj(GridPool_hg(X)) [+ <IMG_SEP>]   [Nh, D]
@@ -43,7 +45,20 @@ def init_params(key: jax.Array, cfg: NaVidConfig) -> Params:
   if cfg.use_context_token:
     params['qformer'] = qformer.init_qformer(kq, cfg.qformer, dv)
     params['context'] = qformer.init_context_token(kc, cfg.qformer.width, dv, cfg.llm.width)
+  if cfg.prev_action:
+    params['prev_action'] = {'embedding': 0.02 * jax.random.normal(jax.random.fold_in(kp, 1),
+                                                                   (PREV_ROWS, cfg.llm.width))}
   return params
+
+
+PREV_ROWS = 5  # none (an episode's first frame), then primitives 0..3 (stop, forward, left, right)
+
+
+def prev_primitives(prims_BF: Any) -> np.ndarray:
+  """Primitives executed per step [B,F] (step k: from frame k to frame k + 1) -> the
+  primitive that led to each frame [B,F], -1 at frame 0 (`encode_frames`' prev)."""
+  p = np.asarray(prims_BF, np.int32)
+  return np.concatenate([np.full(p.shape[:-1] + (1,), -1, np.int32), p[..., :-1]], axis=-1)
 
 
 def abstract_params(cfg: NaVidConfig) -> Params:
@@ -65,9 +80,14 @@ def check_instruction(cfg: NaVidConfig, ids_BL: Any, mask_BL: Any) -> None:
 
 
 def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, instr_ids_BL: jax.Array,
-                  instr_mask_BL: jax.Array) -> tuple[jax.Array, jax.Array]:
+                  instr_mask_BL: jax.Array, prev_B: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
   """Frames uint8 [B,H,W,3] (one per row, with that row's instruction) ->
-  (history tokens [B,Nh,D], current tokens [B,Nc,D]) in the compute dtype."""
+  (history tokens [B,Nh,D], current tokens [B,Nc,D]) in the compute dtype.
+  prev_B i32[B]: the primitive executed just before each frame (-1: none, an episode's
+  first frame); needed with cfg.prev_action, ignored without."""
+  if cfg.prev_action and prev_B is None:
+    raise ValueError('model.prev_action=True: encode_frames needs prev (the primitive executed '
+                     'before each frame, -1 at an episode start)')
   dt = cfg.compute_dtype
   x_BPE = vision.encode(params['vision'], cfg.vision, frames_BHW3, dt, final_norm=False)
   b, d = x_BPE.shape[0], cfg.llm.width
@@ -82,6 +102,10 @@ def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, inst
     ctx_BD = qformer.context_token(params['context'], q_BMC, x_BPE, d, dt)[:, None]
     hist = jnp.concatenate([ctx_BD, hist], axis=1)
     cur = jnp.concatenate([ctx_BD, cur], axis=1)
+  if cfg.prev_action:
+    row = jnp.clip(jnp.asarray(prev_B, jnp.int32) + 1, 0, PREV_ROWS - 1)
+    add_B1D = params['prev_action']['embedding'][row][:, None].astype(dt)
+    hist, cur = hist + add_B1D, cur + add_B1D
   if cfg.use_image_sep:
     sep = SPECIAL_TOKENS.index('<IMG_SEP>')
     sep_BD = llm.embed(params['llm'], jnp.full((b, 1), sep, jnp.int32), dt)
@@ -90,12 +114,15 @@ def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, inst
 
 
 def encode_episode(params: Params, cfg: NaVidConfig, frames_BFHW3: jax.Array,
-                   instr_ids_BL: jax.Array, instr_mask_BL: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """All frames of B episodes -> (hist [B,F,Nh,D], cur [B,F,Nc,D]); each frame encoded once."""
+                   instr_ids_BL: jax.Array, instr_mask_BL: jax.Array,
+                   prev_BF: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+  """All frames of B episodes -> (hist [B,F,Nh,D], cur [B,F,Nc,D]); each frame encoded once.
+  prev_BF: `prev_primitives` of the episodes' primitives (with cfg.prev_action)."""
   b, f = frames_BFHW3.shape[:2]
   rep = lambda a: jnp.repeat(jnp.asarray(a), f, axis=0)
+  prev = None if prev_BF is None else jnp.asarray(prev_BF, jnp.int32).reshape(b * f)
   h, c = encode_frames(params, cfg, frames_BFHW3.reshape((b * f,) + frames_BFHW3.shape[2:]),
-                       rep(instr_ids_BL), rep(instr_mask_BL))
+                       rep(instr_ids_BL), rep(instr_mask_BL), prev)
   return h.reshape(b, f, *h.shape[1:]), c.reshape(b, f, *c.shape[1:])
 
 
@@ -118,18 +145,20 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
 
 class Batch(NamedTuple):
   """A training batch of packed sequences: meta [B,T], frames uint8 [B,F,H,W,3],
-  instruction ids/mask [B,L] (Q-Former text input)."""
+  instruction ids/mask [B,L] (Q-Former text input), and with cfg.prev_action the
+  primitive before each frame i32[B,F] (`prev_primitives`; None without)."""
   meta: sequence.TokenMeta
   frames: jax.Array
   instr_ids: jax.Array
   instr_mask: jax.Array
+  prev: Any = None
 
 
 def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, dict]:
   """Next-token cross-entropy on answer tokens only: sum_i w_i CE_i / sum_i w_i, where
   w = 1/len(answer) per branch, so the loss is the mean over branches of each branch's
   mean token loss (equal to the mean of the per-sample losses)."""
-  hist, cur = encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask)
+  hist, cur = encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask, batch.prev)
   _, hidden = forward_sequence(params, cfg, batch.meta, hist, cur, return_logits=False)
   tgt = jnp.asarray(batch.meta.target)
   w = jnp.asarray(batch.meta.loss_w) * (tgt >= 0)

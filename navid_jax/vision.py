@@ -12,7 +12,10 @@ over stacked parameters, so the 39-block tower compiles as one block.
 
 Parameter tree (fp32; names mirror HF where sensible):
   embeddings/{class_embedding [D], position_embedding [T,D],
-              patch_embedding [I,J,C,D], patch_bias [D]}
+              patch_embedding [I,J,C,D], patch_bias [D]}       (stem 'patch')
+  embeddings/{class_embedding, position_embedding,
+              stem_{k}/{kernel [3,3,Cin,Ck], bias [Ck]}, stem_out/{kernel [Cn,D], bias [D]}}
+                                                                (stem 'conv', k < log2 patch)
   layers/{layer_norm1, layer_norm2}/{weight, bias} [L,D]
   layers/self_attn/{qkv [L,D,3,N,H], q_bias [L,N,H], v_bias [L,N,H],
                     proj_kernel [L,N,H,D], proj_bias [L,D]}
@@ -92,12 +95,19 @@ class _Embeddings(nn.Module):
     init = nn.initializers.normal(0.02)
     cls_D = self.param('class_embedding', init, (d,), jnp.float32)
     pos_TD = self.param('position_embedding', init, (cfg.num_patches + 1, d), jnp.float32)
-    kernel_IJCD = self.param('patch_embedding', init, (p, p, 3, d), jnp.float32)
-    bias_D = self.param('patch_bias', nn.initializers.zeros, (d,), jnp.float32)
     b = pixels_BHWC.shape[0]
-    x_BYIXJC = pixels_BHWC.reshape(b, g, p, g, p, 3).astype(self.dtype)
-    x_BYXD = jnp.einsum('BYIXJC,IJCD->BYXD', x_BYIXJC, kernel_IJCD.astype(self.dtype))
-    x_BPD = x_BYXD.reshape(b, g * g, d) + bias_D.astype(self.dtype)
+    if cfg.stem == 'conv':
+      x = pixels_BHWC.astype(self.dtype)
+      for k, ch in enumerate(cfg.stem_channels):  # each halves H and W: S -> S / patch = grid
+        x = nn.gelu(nn.Conv(ch, (3, 3), strides=(2, 2), padding='SAME', dtype=self.dtype,
+                            param_dtype=jnp.float32, name=f'stem_{k}')(x), approximate=False)
+      x_BPD = nn.Dense(d, dtype=self.dtype, param_dtype=jnp.float32, name='stem_out')(x.reshape(b, g * g, -1))
+    else:
+      kernel_IJCD = self.param('patch_embedding', init, (p, p, 3, d), jnp.float32)
+      bias_D = self.param('patch_bias', nn.initializers.zeros, (d,), jnp.float32)
+      x_BYIXJC = pixels_BHWC.reshape(b, g, p, g, p, 3).astype(self.dtype)
+      x_BYXD = jnp.einsum('BYIXJC,IJCD->BYXD', x_BYIXJC, kernel_IJCD.astype(self.dtype))
+      x_BPD = x_BYXD.reshape(b, g * g, d) + bias_D.astype(self.dtype)
     cls_B1D = jnp.broadcast_to(cls_D.astype(self.dtype), (b, 1, d))
     return jnp.concatenate([cls_B1D, x_BPD], axis=1) + pos_TD.astype(self.dtype)
 

@@ -218,6 +218,9 @@ def _linear(sd, key: str, din: int, dout: int) -> dict[str, np.ndarray]:
 
 def _vit_params(sd: Mapping[str, Any], cfg: Any, names: dict[str, str], pre: str,
                 final: dict[str, np.ndarray]) -> Params:
+  if cfg.stem != 'patch':
+    raise WeightError(f"EVA ViT weights have a patch-embedding stem: set vision.stem='patch' "
+                      f"(got {cfg.stem!r})")
   d, f, n, p = cfg.width, cfg.mlp_dim, cfg.heads, cfg.patch_size
   h, t = d // n, cfg.num_patches + 1
   layers = []

@@ -71,6 +71,41 @@ def test_agent_logits_equal_from_scratch_forward(setup, batched):
   assert checked >= 8 and any(infos[t].queried.any() for t in range(ag.C + 1, F))  # after the wrap
 
 
+def test_prev_action_input_equals_from_scratch_forward(setup):
+  """model.prev_action: the agent adds the embedding of the primitive it executed before
+  each frame; its logits equal the from-scratch forward whose frames get
+  `prev_primitives` of the executed primitives (what training's batches carry), and
+  differ from those without it."""
+  tok, _, _, _, instr, frames, forced = setup
+  cfg, params = helpers.tiny(history_capacity=4, prev_action=True)
+  assert params['prev_action']['embedding'].shape == (model.PREV_ROWS, cfg.llm.width)
+  ag = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60))
+  st, infos, prims = _run(ag, params, instr, frames, forced, [0, 1])
+  assert np.asarray(st.prev).tolist() == prims[:, -1].tolist()
+  ids, msk = helpers.instruction_arrays(cfg, instr[:2])
+  prev = model.prev_primitives(prims)
+  assert (prev[:, 0] == -1).all() and (prev[:, 1:] == prims[:, :-1]).all()
+  enc = lambda p: model.encode_episode(params, cfg, frames[:2], jnp.asarray(ids), jnp.asarray(msk), p)
+  hist, cur = enc(jnp.asarray(prev))
+  hist0, cur0 = enc(jnp.full_like(jnp.asarray(prev), -1))
+  checked = moved = 0
+  for t in range(F):
+    for b in range(2):
+      if not infos[t].queried[b]:
+        continue
+      m = sequence.build_step(ag.tp, t, ag.tp.nav_prompt(instr[b]), length=L)
+      i = int((m.kind != sequence.PAD).sum()) - 1
+      ref = np.asarray(_forward(params, cfg, m, hist[b:b + 1], cur[b:b + 1])[0][0, i])
+      np.testing.assert_allclose(infos[t].logits[b], ref, atol=2e-5 * max(1.0, np.abs(ref).max()))
+      if t > 0:
+        off = np.asarray(_forward(params, cfg, m, hist0[b:b + 1], cur0[b:b + 1])[0][0, i])
+        moved += int(np.abs(off - ref).max() > 1e-3)
+      checked += 1
+  assert checked >= 5 and moved == checked - 2  # every query after frame 0 reads its prev
+  with pytest.raises(ValueError, match='prev_action=True.*needs prev'):
+    model.encode_frames(params, cfg, frames[:1, 0], jnp.asarray(ids[:1]), jnp.asarray(msk[:1]))
+
+
 def test_candidate_scores_equal_from_scratch(setup):
   """The agent's candidate scores (Info.scores, its default 'trie' score; the shared answer
   prefix "The next action is" computed once for all candidates) equal those of per-candidate

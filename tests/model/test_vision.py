@@ -150,3 +150,41 @@ def test_scan_unroll_same_params_and_features(ref):
     np.testing.assert_allclose(got, want, atol=1e-5)
   with pytest.raises(ValueError, match='scan_unroll'):
     VisionConfig(scan_unroll=0)
+
+
+def test_conv_stem_matches_torch_reference():
+  """stem='conv': log2(patch) 3x3 stride-2 convs ('SAME': one pixel of zero padding after,
+  none before) with exact GELU, a linear map to width, then class token and positions;
+  against torch's conv2d on the same weights; the blocks after it run as for 'patch'."""
+  import torch.nn.functional as F
+  cfg = dataclasses.replace(CFG, stem='conv')
+  assert cfg.stem_channels == (16, 16, 24)  # width 48, patch 8: doubling to width/2, >= 16
+  params = vision.init_vision(jax.random.key(3), cfg)
+  emb = params['embeddings']
+  assert 'patch_embedding' not in emb and sorted(k for k in emb if k.startswith('stem')) == \
+      ['stem_0', 'stem_1', 'stem_2', 'stem_out']
+  rng = np.random.default_rng(1)
+  pix = rng.normal(size=(2, 32, 32, 3)).astype(np.float32)
+  got = np.asarray(vision._Embeddings(cfg, jnp.float32).apply({'params': emb}, pix))
+  x = torch.from_numpy(pix.transpose(0, 3, 1, 2))
+  with torch.no_grad():
+    for k in range(3):
+      w = torch.from_numpy(np.asarray(emb[f'stem_{k}']['kernel']).transpose(3, 2, 0, 1).copy())
+      x = F.gelu(F.conv2d(F.pad(x, (0, 1, 0, 1)), w, torch.from_numpy(np.array(emb[f'stem_{k}']['bias'])),
+                          stride=2))
+    x = x.permute(0, 2, 3, 1).reshape(2, 16, -1).numpy()
+  tok = x @ np.asarray(emb['stem_out']['kernel']) + np.asarray(emb['stem_out']['bias'])
+  cls = np.broadcast_to(np.asarray(emb['class_embedding']), (2, 1, 48))
+  want = np.concatenate([cls, tok], 1) + np.asarray(emb['position_embedding'])
+  np.testing.assert_allclose(got, want, atol=1e-5)
+  feats = vision.encode(params, cfg, rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8))
+  assert feats.shape == (2, cfg.num_patches, cfg.width) and np.isfinite(np.asarray(feats)).all()
+
+
+def test_conv_stem_config_and_weights_errors(ref):
+  with pytest.raises(ValueError, match="stem='cnn'.*'patch' or 'conv'"):
+    VisionConfig(stem='cnn')
+  with pytest.raises(ValueError, match='power of two.*patch_size=14'):
+    VisionConfig(image_size=224, patch_size=14, stem='conv')
+  with pytest.raises(weights.WeightError, match="stem='patch'"):
+    weights.params_from_hf_vision(ref[2], dataclasses.replace(CFG, stem='conv'))

@@ -111,6 +111,29 @@ def test_loss_falls_on_collected_data(runs):
   assert np.std(per_sample) > 1e-4   # the branches differ: the mean is not trivially equal
 
 
+def test_prev_action_batches_carry_the_executed_primitives(runs):
+  """model.prev_action: each batch row carries, per frame, the primitive executed before it
+  (-1 at frame 0 and on padding), and the loss reads it."""
+  from navid_jax import sequence
+  a, *_ = runs
+  job = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True)))
+  tok = train_state.load_tokenizer(a)
+  ds = data.Dataset(os.path.join(a, 'data'))
+  batch, _ = training.build_batch(job, tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
+  plain, _ = training.build_batch(_job(a), tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
+  assert plain.prev is None and batch.prev.shape == (2, 16)
+  for r in range(2):
+    t = ds.trajectory(r)
+    n = min(len(t['frames']), 16)
+    assert batch.prev[r, 0] == -1 and (batch.prev[r, n:] == -1).all()
+    np.testing.assert_array_equal(batch.prev[r, 1:n], t['primitives'][:n - 1])
+  params = model.init_params(jax.random.key(0), job.model)
+  loss = jax.jit(lambda p, b: model.loss_fn(p, job.model, b)[0])
+  with_prev = float(loss(params, jax.tree.map(jnp.asarray, batch)))
+  without = float(loss(params, jax.tree.map(jnp.asarray, batch._replace(prev=np.full_like(batch.prev, -1)))))
+  assert np.isfinite(with_prev) and abs(with_prev - without) > 1e-5
+
+
 def test_dagger_round_adds_expert_labelled_samples(runs):
   a, *_ = runs
   job = _job(a)
