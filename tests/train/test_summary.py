@@ -76,6 +76,10 @@ def test_trajectory_summaries(monkeypatch):
   assert sm['landmark_share'] == sum(sum(e['named']) for e in sm['entries']) / sm['landmarks']
   assert sm['bleu4'] == bleu.corpus_bleu([[bleu.tokenize(t)] for t in w.texts], [bleu.tokenize(t) for t in texts])
   assert all(0 <= e['bleu4'] <= 1 for e in sm['entries'])
+  # With model.prev_action the decoder needs the executed primitives, and says so.
+  pcfg, pparams = helpers.tiny(prev_action=True)
+  with pytest.raises(ValueError, match='prev_action=True.*primitives_BF'):
+    summaries.describe_trajectories(pparams, pcfg, tok, frames, [5, 3])
 
 
 def test_landmarks_of_the_route():
