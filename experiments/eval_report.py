@@ -43,6 +43,14 @@ def markdown_table(results: dict) -> str:
   return '\n'.join(lines) + '\n'
 
 
+def length_bin_label(b: dict) -> str:
+  """'4-6 m', or '>= 10 m' for the open last bin (hi None; files of the eighth session's
+  first runs wrote 1e9 there)."""
+  if b.get('hi') is None or b['hi'] >= 1e8:
+    return f'>= {b["lo"]:g} m'
+  return f'{b["lo"]:g}-{b["hi"]:g} m'
+
+
 def _ci(ci) -> str:
   return '-' if not ci or math.isnan(ci[0]) else f'[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]'
 
@@ -54,8 +62,7 @@ def _length_section(results: dict) -> list[str]:
     return []
   first = next(iter(splits.values()))
   r = next(iter(first))
-  name = lambda b: f'{b["lo"]:g}-{b["hi"]:g} m' if b['hi'] is not None else f'>= {b["lo"]:g} m'
-  head = f'| split (radius {r} m) | ' + ' | '.join(name(b) for b in first[r]) + ' |'
+  head = f'| split (radius {r} m) | ' + ' | '.join(length_bin_label(b) for b in first[r]) + ' |'
   lines = ['', 'SR (%) by start-goal geodesic, [95% Wilson interval] (episodes):', '', head,
            '|' + ' --- |' * (head.count('|') - 1)]
   for s, per in splits.items():

@@ -1,4 +1,6 @@
-"""Figures of evaluation results (issue 8): SR by start-goal geodesic for several policies.
+"""Figures, drawn with PIL (no plotting library) and written atomically: a training run's
+curves.png (`training_curves`, written by `experiments.train` and `train_seq2seq`), and
+SR by start-goal geodesic for several evaluated policies (issue 8):
 
   python -m experiments.plots by-length --out sr_by_length.png \
       expert-noisy=eval/a/results.json seq2seq-rgb=eval/b/results.json ...
@@ -6,7 +8,7 @@
 Each LABEL=PATH is a `results.json` written by `python -m experiments.evaluate`; the figure
 has one group of bars per length bin (the evaluator's bins, `evaluation.LENGTH_BINS_M`) and
 one bar per policy, with its 95% Wilson interval as a whisker and the bin's episode count
-underneath (one number where every policy ran the same episodes). Drawn with PIL (no plotting library), written atomically.
+underneath (one number where every policy ran the same episodes).
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import json
 import os
 import sys
 
-from experiments.eval_report import rkey
+from experiments.eval_report import length_bin_label, rkey
 
 COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75))
 
@@ -35,13 +37,6 @@ def load_bins(path: str, split: str, radius: float) -> list[dict]:
   if rkey(radius) not in by:
     raise ValueError(f'{path}: no success radius {rkey(radius)} in by_length; it has {sorted(by)}')
   return by[rkey(radius)]
-
-
-def _bin_label(b: dict) -> str:
-  hi = b.get('hi')
-  if hi is None or hi >= 1e8:  # open last bin (older files wrote 1e9)
-    return f'>= {b["lo"]:g} m'
-  return f'{b["lo"]:g}-{hi:g} m'
 
 
 def by_length_png(entries: list[tuple[str, list[dict]]], path: str, title: str,
@@ -70,7 +65,7 @@ def by_length_png(entries: list[tuple[str, list[dict]]], path: str, title: str,
   bar = group * 0.8 / n_pol
   for i in range(n_bins):
     x0 = left + i * group + group * 0.1
-    d.text((x0, h - bottom + 4), _bin_label(entries[0][1][i]), fill='black')
+    d.text((x0, h - bottom + 4), length_bin_label(entries[0][1][i]), fill='black')
     for j, (label, bins) in enumerate(entries):
       b, c = bins[i], COLOURS[j % len(COLOURS)]
       xa, xb = x0 + j * bar, x0 + (j + 1) * bar - 2
@@ -88,9 +83,39 @@ def by_length_png(entries: list[tuple[str, list[dict]]], path: str, title: str,
     ly = h - 46 + 16 * (j // 3)
     d.rectangle([lx, ly + 2, lx + 10, ly + 12], fill=c)
     d.text((lx + 14, ly), label, fill='black')
+  _save(img, path)
+
+
+def _save(img, path: str) -> None:
+  """Write a PIL image atomically (a temporary file, then a rename)."""
   tmp = path + '.tmp.png'
   img.save(tmp)
   os.replace(tmp, path)
+
+
+def training_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
+  """PNG of the training loss (blue) and answer accuracy (orange, right axis 0..1) from a
+  run's log.jsonl (the run's curves.png); nothing with fewer than two progress records."""
+  from PIL import Image, ImageDraw
+  with open(log_path) as f:
+    recs = [r for r in map(json.loads, f) if 'loss' in r]
+  if len(recs) < 2:
+    return
+  w, h, m = size[0], size[1], 40
+  img = Image.new('RGB', size, 'white')
+  d = ImageDraw.Draw(img)
+  d.rectangle([m, m // 2, w - m, h - m], outline='black')
+  steps = [r['step'] for r in recs]
+  lo, hi = min(steps), max(steps)
+  lmax = max(r['loss'] for r in recs)
+  x = lambda st: m + (w - 2 * m) * (st - lo) / max(hi - lo, 1)
+  y = lambda v, top: h - m - (h - 1.5 * m) * v / top
+  d.line([(x(r['step']), y(r['loss'], lmax)) for r in recs], fill=COLOURS[0], width=2)
+  acc = [r.get('answer_acc', r.get('token_acc')) for r in recs]
+  if None not in acc:
+    d.line([(x(r['step']), y(a, 1.0)) for r, a in zip(recs, acc)], fill=COLOURS[1], width=2)
+  d.text((m, 4), f'loss (blue, max {lmax:.2f}) and answer accuracy (orange, 0..1); steps {lo}..{hi}', fill='black')
+  _save(img, png_path)
 
 
 def main(argv=None) -> int:

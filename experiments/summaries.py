@@ -145,7 +145,7 @@ def trajectory_summaries(policy: evaluation.Policy, split: str, n: int, scfg: Si
   d = pipeline.collect_oracle(w, scfg)
   ag = policy.agent
   texts, _ = describe_trajectories(policy.params, ag.cfg, ag.tok, d['frames'], d['lengths'],
-                                   primitives_BF=d['primitives'] if ag.cfg.prev_action else None)
+                                   primitives_BF=d['primitives'])
   s_np, e_np = jax.device_get((w.scenes, w.episodes))
   entries = []
   for b in range(n):

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import enable_compile_cache, evaluation, pipeline, training
+from experiments import enable_compile_cache, evaluation, pipeline, plots, training
 from navid_jax import data, train_state
 from navid_jax import seq2seq as s2s
 from navid_jax.config import ActionConfig, get_config, override
@@ -209,7 +209,7 @@ def run(job: Job, log=print) -> dict:
     if training.over_time(rc, t_job, step, tcfg.total_steps):
       return training.stop_for_time(ckpt, state, pos, t_job, step, tcfg.total_steps, job.run_dir, log)
   ckpt.close()
-  training.plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
+  plots.training_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   return result or evaluate(state.params, step)
 
 

@@ -21,7 +21,7 @@ import time
 import jax
 import numpy as np
 
-from experiments import pipeline
+from experiments import pipeline, plots
 from navid_jax import actions, data, model, sequence, tblog, train_state, vision_warmup
 from navid_jax import agent as agent_lib
 from navid_jax.config import NaVidConfig, get_config
@@ -293,16 +293,17 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None) -> tuple[model.Batc
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)
-    pv = np.full((f_pad,), -1, np.int32)  # frames past the trajectory: never referenced
-    n = min(len(traj['frames']), f_pad)
-    pv[:n] = model.prev_primitives(traj['primitives'][:n])
-    prev.append(pv)
+    if cfg.prev_action:
+      pv = np.full((f_pad,), -1, np.int32)  # frames past the trajectory: never referenced
+      n = min(len(traj['frames']), f_pad)
+      pv[:n] = model.prev_primitives(traj['primitives'][:n])
+      prev.append(pv)
   iid = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
   msk = np.zeros_like(iid, bool)
   for b, (_, r, _) in enumerate(rows):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
   meta = sequence.stack(metas)
-  return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if cfg.prev_action else None),
+  return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if prev else None),
           int(np.sum(meta.kind != sequence.PAD)))
 
 
@@ -374,30 +375,6 @@ def tb_scalars(rec: dict) -> dict[str, float]:
   if 'eval' in rec:
     return {f'eval/{k}': float(rec['eval'][k]) for k in TB_EVAL if k in rec['eval']}
   return {f'train/{k}': float(rec[k]) for k in TB_TRAIN if k in rec}
-
-
-def plot_curves(log_path: str, png_path: str, size=(640, 360)) -> None:
-  """PNG of the training loss (blue) and answer accuracy (orange, right axis 0..1) from log.jsonl."""
-  from PIL import Image, ImageDraw
-  with open(log_path) as f:
-    recs = [r for r in map(json.loads, f) if 'loss' in r]
-  if len(recs) < 2:
-    return
-  w, h, m = size[0], size[1], 40
-  img = Image.new('RGB', size, 'white')
-  d = ImageDraw.Draw(img)
-  d.rectangle([m, m // 2, w - m, h - m], outline='black')
-  steps = [r['step'] for r in recs]
-  lo, hi = min(steps), max(steps)
-  lmax = max(r['loss'] for r in recs)
-  x = lambda st: m + (w - 2 * m) * (st - lo) / max(hi - lo, 1)
-  y = lambda v, top: h - m - (h - 1.5 * m) * v / top
-  d.line([(x(r['step']), y(r['loss'], lmax)) for r in recs], fill=(31, 119, 180), width=2)
-  acc = [r.get('answer_acc', r.get('token_acc')) for r in recs]
-  if None not in acc:
-    d.line([(x(r['step']), y(a, 1.0)) for r, a in zip(recs, acc)], fill=(255, 127, 14), width=2)
-  d.text((m, 4), f'loss (blue, max {lmax:.2f}) and answer accuracy (orange, 0..1); steps {lo}..{hi}', fill='black')
-  img.save(png_path)
 
 
 # ---- the job ---------------------------------------------------------------------------
@@ -497,11 +474,11 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
       train_state.save(ckpt, state, {'data_position': pos})
     if over_time(rc, t_job, step, tcfg.total_steps):
       tb.close()
-      plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
+      plots.training_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
       return stop_for_time(ckpt, state, pos, t_job, step, tcfg.total_steps, job.run_dir, log)
   ckpt.close()
   tb.close()
-  plot_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
+  plots.training_curves(log_path, os.path.join(job.run_dir, 'curves.png'))
   if not result:  # nothing left to train (already finished): evaluate what is there
     result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh, w_train=w_fit)
   return result

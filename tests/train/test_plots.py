@@ -52,3 +52,21 @@ def test_errors_name_what_is_wrong(tmp_path, capsys):
     assert msg in capsys.readouterr().err
   with pytest.raises(ValueError, match='radius 3.0'):
     plots.load_bins(a, 'val_unseen', 3.0)
+
+
+def test_bin_labels_and_training_curves(tmp_path):
+  from experiments.eval_report import length_bin_label
+  assert length_bin_label(dict(lo=4.0, hi=6.0)) == '4-6 m'
+  assert length_bin_label(dict(lo=10.0, hi=None)) == length_bin_label(dict(lo=10.0, hi=1e9)) == '>= 10 m'
+  log = tmp_path / 'log.jsonl'
+  log.write_text(json.dumps(dict(step=1, loss=6.0, answer_acc=0.0)) + '\n')
+  png = tmp_path / 'curves.png'
+  plots.training_curves(str(log), str(png))
+  assert not png.exists()  # one progress record: no curve
+  with open(log, 'a') as f:
+    f.write(json.dumps(dict(step=5, eval=dict(sr=0.0))) + '\n')
+    f.write(json.dumps(dict(step=10, loss=1.0, answer_acc=0.8)) + '\n')
+  plots.training_curves(str(log), str(png))
+  img = np.asarray(Image.open(png).convert('RGB'))
+  assert img.shape == (360, 640, 3) and (img == plots.COLOURS[0]).all(-1).any() and (img == plots.COLOURS[1]).all(-1).any()
+  assert not list(tmp_path.glob('*.tmp.png'))

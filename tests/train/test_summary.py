@@ -65,7 +65,8 @@ def test_trajectory_summaries(monkeypatch):
   tok = helpers.tokenizer()
   scfg = get_sim_config('tiny', max_steps=60)
   frames = np.asarray(jax.random.randint(jax.random.key(3), (2, 5, 32, 32, 3), 0, 256), np.uint8)
-  monkeypatch.setattr(pipeline, 'collect_oracle', lambda w, s: dict(frames=frames, lengths=np.array([5, 3])))
+  monkeypatch.setattr(pipeline, 'collect_oracle', lambda w, s: dict(frames=frames, lengths=np.array([5, 3]),
+                                                                     primitives=np.ones((2, 5), np.int32)))
   policy = evaluation.Policy('navid', 'agent', agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60)), params)
   sm = summaries.trajectory_summaries(policy, 'val_seen', 2, scfg)
   w = pipeline.worlds('val_seen', [0, 1], scfg)
