@@ -41,14 +41,18 @@ def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
 @pytest.mark.parametrize('t,s,masked', [(3, 5, True), (3, 5, False), (4, 7, True), (5, 4, False), (6, 6, True)])
 def test_pad_to_even_leaves_the_attention_unchanged(t, s, masked):
   """Odd T/S padded by one (what the cuDNN path does): the first T rows equal the
-  unpadded attention, here both through the XLA path; the padded key is never attended."""
+  unpadded attention, here both through the XLA path; the padded key is never attended.
+  At full fp32 matmul precision: a GPU's default (TF32) rounds the two shapes' products
+  differently, by ~6e-4 (seen on an H100), which is not what this test is about."""
   q, kk, v = _qkv(jax.random.key(t + s), 2, t, s, 4, 2, 8, jnp.float32)
   mask = jnp.asarray(np.random.default_rng(t).random((2, t, s)) > 0.3) if masked else None
   q2, k2, v2, m2 = layers.pad_to_even(q, kk, v, mask)
   assert q2.shape[1] % 2 == 0 and k2.shape[1] % 2 == 0 and m2.shape[1:] == (q2.shape[1], k2.shape[1])
   assert not bool(m2[:, :, s:].any()) and not bool(m2[:, t:].any())
-  got = layers.attention(q2, k2, v2, m2)[:, :t]
-  np.testing.assert_allclose(np.asarray(got), np.asarray(layers.attention(q, kk, v, mask)), atol=1e-6)
+  with jax.default_matmul_precision('highest'):
+    got = layers.attention(q2, k2, v2, m2)[:, :t]
+    want = layers.attention(q, kk, v, mask)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
 
 
 def _case(t, s, n, k, h, masked):
