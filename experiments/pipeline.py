@@ -284,14 +284,24 @@ def expert_agreement(roll: dict) -> dict:
   expert's label? With beta = 1 (the expert drives) this is the policy's accuracy along
   the expert's own path, free of closed-loop drift: it shows whether the model follows the
   frames before SR moves. `agree_prior` is the share of the most frequent label (what an
-  agent that always gives one answer can reach)."""
+  agent that always gives one answer can reach). With `primitives` (executed per step) also
+  `agree_prev_prior`: the most frequent label for each previous primitive (none at step 0),
+  the best any policy that sees only the previous primitive can reach (the bar for
+  model.prev_action: above it, the model reads more than its last action)."""
   q = np.asarray(roll['queried'], bool)
   lab, mod = np.asarray(roll['labels'])[q], np.asarray(roll['model_actions'])[q]
   n = int(q.sum())
+  with_prev = 'primitives' in roll
   if n == 0:
-    return dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0)
-  prior = np.unique(lab, return_counts=True)[1].max() / n
-  return dict(agree=float(np.mean(lab == mod)), agree_prior=float(prior), agree_queries=n)
+    out = dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0)
+    return dict(out, agree_prev_prior=float('nan')) if with_prev else out
+  majority = lambda x: np.unique(x, return_counts=True)[1].max()
+  out = dict(agree=float(np.mean(lab == mod)), agree_prior=float(majority(lab) / n), agree_queries=n)
+  if with_prev:
+    prims = np.asarray(roll['primitives'])
+    prev = np.concatenate([np.full(prims.shape[:-1] + (1,), -1), prims[..., :-1]], axis=-1)[q]
+    out['agree_prev_prior'] = float(sum(majority(lab[prev == v]) for v in np.unique(prev)) / n)
+  return out
 
 
 def dagger_branches(tok, tp, cfg: NaVidConfig, instruction: str, roll: dict, b: int):

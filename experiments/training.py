@@ -327,9 +327,10 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mes
              w_train: pipeline.Worlds | None = None) -> dict:
   """SR/SPL/NE/OS/TL/nDTW at the sim's success radius, with the evaluator's rollout
   (`experiments.evaluation`: metrics only, no frames copied to the host); with
-  run.eval_agreement also `agree` / `agree_prior` (`pipeline.expert_agreement` of a
-  rollout on the same worlds with the expert driving), and given `w_train` (training
-  episodes) `agree_train` / `agree_train_prior` the same way on those."""
+  run.eval_agreement also `agree` / `agree_prior` / `agree_prev_prior`
+  (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving),
+  and given `w_train` (training episodes) `agree_train` / `agree_train_prior` /
+  `agree_train_prev_prior` the same way on those."""
   from experiments import evaluation  # it imports this module
   ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   policy = evaluation.Policy('navid', 'agent', ag, params)
@@ -366,7 +367,7 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 
 TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
 TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn', 'agree',
-           'agree_prior', 'agree_train', 'agree_train_prior')
+           'agree_prior', 'agree_prev_prior', 'agree_train', 'agree_train_prior', 'agree_train_prev_prior')
 
 
 def tb_scalars(rec: dict) -> dict[str, float]:

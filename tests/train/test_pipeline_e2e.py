@@ -210,6 +210,15 @@ def test_expert_agreement_counts_live_queries_only():
   assert got == dict(agree=0.5, agree_prior=0.75, agree_queries=4)
   none = pipeline.expert_agreement(dict(roll, queried=np.zeros((2, 4), bool)))
   assert none['agree_queries'] == 0 and np.isnan(none['agree'])
+  # the previous executed primitive at each query: (-1, 1, 2) in row 0, -1 in row 1
+  prims = np.array([[1, 1, 2, 0], [2, 0, 0, 0]])
+  got = pipeline.expert_agreement(dict(roll, primitives=prims))
+  # prev -1 -> labels (3, 3): 2; prev 1 -> (5): 1; prev 2 -> (3): 1; 4 of 4
+  assert got == dict(agree=0.5, agree_prior=0.75, agree_queries=4, agree_prev_prior=1.0)
+  prims = np.array([[1, 1, 1, 0], [2, 0, 0, 0]])  # prev 1 -> labels (5, 3): 1 of 2
+  assert pipeline.expert_agreement(dict(roll, primitives=prims))['agree_prev_prior'] == 0.75
+  assert np.isnan(pipeline.expert_agreement(dict(roll, primitives=prims, queried=np.zeros((2, 4), bool)))
+                  ['agree_prev_prior'])
 
 
 def test_bad_config_fails_at_start_naming_the_field():
