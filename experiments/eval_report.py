@@ -35,12 +35,27 @@ def markdown_table(results: dict) -> str:
       cells = [f'{a[k] * f:.2f}' if f == 1 else f'{a[k] * f:.1f}' for _, k, f in COLUMNS]
       lines.append(f'| {s} | {r} | {a["episodes"]} | ' + ' | '.join(cells) + f' | {_ci(a.get("success_ci95"))}'
                    + f' | {100 * summ["valid_action_share"]:.1f} | {summ["sec_per_episode_step"]:.2e} |')
-  lines += _length_section(results)
+  lines += _length_section(results) + _behaviour_section(results)
   lines += ['', 's/step: wall time of the compiled batched rollout / (step cap x episodes), '
             'compile excluded; valid actions: share of agent answers that parse (greedy decoding; '
             '100% by construction for candidate scoring and the baselines).']
   lines += summaries_lib.markdown_section(results)
   return '\n'.join(lines) + '\n'
+
+
+def _behaviour_section(results: dict) -> list[str]:
+  """What the policy did: executed primitive shares, and for agents the share of queries
+  whose answer began with the primitive executed just before (copying its last action)."""
+  out = []
+  for s, summ in results['splits'].items():
+    shares = summ.get('primitive_shares')
+    if not shares:
+      continue
+    line = f'- {s}: executed ' + ', '.join(f'{k} {100 * v:.1f}%' for k, v in shares.items())
+    if summ.get('repeat_share') is not None:
+      line += f'; queries that repeat the last primitive {100 * summ["repeat_share"]:.1f}%'
+    out.append(line)
+  return ['', 'What the policy did:', ''] + out if out else []
 
 
 def length_bin_label(b: dict) -> str:

@@ -417,10 +417,26 @@ def _record(policy: Policy, split: str, index: int, w: pipeline.Worlds, out: dic
       path_length=float(out['path_length'][b]), steps=int(out['steps'][b]),
       stopped=bool(out['stopped'][b]), error=bool(out['error'][b]), geodesic=float(w.episodes.geodesic[b]),
       queries=int(out['queried'][b].sum()), invalid_actions=int(out['invalid'][b].sum()),
-      one_pass_queries=int(out['one_pass'][b].sum()),
+      one_pass_queries=int(out['one_pass'][b].sum()), **_repeats(out, b),
       primitives=[int(p) for p in out['primitives'][b][valid]],
       actions=[labels[t] for t in np.nonzero(out['queried'][b])[0]] if policy.kind == 'agent' else [],
       track=np.round(out['track'][b][:n], 4).tolist())
+
+
+def _repeats(out: dict, b: int) -> dict[str, int]:
+  """Queries after world b's first step, and how many of them began with the primitive
+  executed just before (a policy that copies its last action scores near 1)."""
+  prims = out['primitives'][b]
+  t = np.nonzero(out['queried'][b] & out['valid'][b])[0]
+  t = t[t > 0]
+  return dict(repeat_queries=len(t), query_repeats=int(np.sum(prims[t] == prims[t - 1])))
+
+
+def primitive_shares(recs: list[dict]) -> dict[str, float]:
+  """Shares of the executed primitives (stop, forward, turn left, turn right) over the
+  records' valid steps; empty without any."""
+  p = np.concatenate([np.asarray(r.get('primitives', []), np.int64) for r in recs] + [np.zeros(0, np.int64)])
+  return {name: float(np.mean(p == k)) for k, name in PRIMITIVE_NAMES.items()} if len(p) else {}
 
 
 def step_labels(policy: Policy, out: dict, b: int) -> list[str]:
@@ -461,9 +477,12 @@ def summarize(policy: Policy, res: dict) -> dict:
   # Queries answered by their one LLM pass (greedy: the answer was in the candidate tree).
   one_pass = sum(r.get('one_pass_queries', 0) for r in recs) / queries if queries else None
   ok = ~np.asarray([r['error'] for r in recs], bool)   # episodes the sampler could not build
+  rq = sum(r.get('repeat_queries', 0) for r in recs)
+  repeat = sum(r.get('query_repeats', 0) for r in recs) / rq if rq else None
   return dict(radius={r: metrics_lib.aggregate({k: v[ok] for k, v in m.items()}) for r, m in res['metrics'].items()},
               sampler_failures=int((~ok).sum()), valid_action_share=share, queries=queries, invalid_actions=invalid,
               one_pass_share=one_pass, by_length={r: by_length(recs, r) for r in res['metrics']},
+              primitive_shares=primitive_shares(recs), repeat_share=repeat,
               mean_steps=float(np.mean([r['steps'] for r in recs])), **res['timing'])
 
 

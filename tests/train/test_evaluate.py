@@ -92,6 +92,20 @@ def test_sampler_failures_left_out(forward_run):
   assert [b['episodes'] for b in bins] == [0, 1, 0, 0, 0] and bins[1]['success'] == 1.0  # the failure left out
   res['records'][0]['one_pass_queries'] = 3  # greedy: 3 of the 4 answers were in the candidate tree
   assert evaluation.summarize(evaluation.Policy('a', 'agent'), res)['one_pass_share'] == 0.75
+  assert summ['primitive_shares'] == {} and summ['repeat_share'] is None  # records without them
+  res['records'][0].update(primitives=[1, 1, 2, 0], repeat_queries=3, query_repeats=1)
+  summ = evaluation.summarize(evaluation.Policy('a', 'agent'), res)
+  assert summ['primitive_shares'] == {'stop': 0.25, 'forward': 0.5, 'turn left': 0.25, 'turn right': 0.0}
+  assert summ['repeat_share'] == pytest.approx(1 / 3)
+
+
+def test_query_repeats_count_answers_that_copy_the_last_primitive():
+  """At each query after the first step: did the answer's first primitive equal the one
+  executed just before? Steps past the episode (valid False) are not counted."""
+  out = dict(primitives=np.array([[1, 1, 1, 2, 2, 0]]), valid=np.array([[1, 1, 1, 1, 1, 0]], bool),
+             queried=np.array([[1, 0, 1, 1, 1, 1]], bool))
+  # queries at t = 2 (1 after 1: repeat), 3 (2 after 1), 4 (2 after 2: repeat); t = 0 and 5 left out
+  assert evaluation._repeats(out, 0) == dict(repeat_queries=3, query_repeats=2)
 
 
 def test_sr_by_length_bins():
@@ -118,6 +132,8 @@ def test_outputs_written(forward_run):
       assert f'| {s} | {r} |' in md
   assert all(c in md for c in ('TL', 'NE', 'OS', 'SR', 'SPL', 'nDTW', 'SDTW', 'SR 95% CI'))
   assert 'SR (%) by start-goal geodesic' in md and '| val_unseen | ' in md.split('by start-goal geodesic')[1]
+  assert '- val_unseen: executed stop ' in md and 'forward 100.0%' not in md  # it stops at the cap
+  assert on_disk['splits']['val_unseen']['repeat_share'] is None     # a baseline is never queried
   for summ in results['splits'].values():  # every episode in exactly one length bin
     assert sum(b['episodes'] for b in summ['by_length']['1.0']) == summ['radius']['1.0']['episodes']
   recs = [json.loads(l) for l in open(os.path.join(out, 'episodes.jsonl'))]
