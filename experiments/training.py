@@ -58,6 +58,9 @@ class RunConfig:
                                  # (navid_jax.vision_warmup), before the first training step
   vision_warmup_batch: int = 64
   vision_warmup_lr: float = 1e-3
+  prev_dropout: float = 0.0      # with model.prev_action: chance that a training frame's
+                                 # previous primitive is blanked (as at frame 0), so the
+                                 # model cannot lean on copying its last action
   time_limit_s: float = 0.0      # > 0: stop (checkpoint saved) once the job has run this long;
                                  # started again on the run dir it resumes (GPU calls of <= 10 min)
 
@@ -72,6 +75,8 @@ class RunConfig:
       raise ValueError(f'RunConfig.decision_weight={self.decision_weight} must be > 0')
     if not self.time_limit_s >= 0:
       raise ValueError(f'RunConfig.time_limit_s={self.time_limit_s} must be >= 0 (0 = no limit)')
+    if not 0 <= self.prev_dropout < 1:
+      raise ValueError(f'RunConfig.prev_dropout={self.prev_dropout} must lie in [0, 1)')
     if self.cotrain_start < 0:
       raise ValueError(f'RunConfig.cotrain_start={self.cotrain_start} must be >= 0')
     if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
@@ -273,22 +278,25 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   caller places it: `jax.device_put` or `sharding.shard_batch`); frames padded to f_pad
   (default the sim's step cap; `run` uses `frame_pad`)."""
   answers = answer_table(tok, job.model.actions, job.run.decision_weight)  # once per batch
-  rows = []
+  rows, rngs = [], []
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
     traj = ds.trajectory(int(i))
     ins, br = traj_branches(job, tok, tp, traj, rng, step, answers)
     rows.append((traj, ins, br))
-  return rows_batch(job, tp, rows, f_pad)
+    rngs.append(rng)
+  return rows_batch(job, tp, rows, f_pad, rngs)
 
 
-def rows_batch(job: Job, tp, rows, f_pad: int | None = None) -> tuple[model.Batch, int]:
+def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple[model.Batch, int]:
   """`build_batch` from (trajectory, instruction ids, branches) per row: each row's first
-  pack (`pipeline.make_packs`), its frames padded to f_pad, the instructions padded."""
+  pack (`pipeline.make_packs`), its frames padded to f_pad, the instructions padded. With
+  `rngs` (one generator a row) and run.prev_dropout > 0, each frame's previous primitive
+  is blanked with that chance; without them, none is."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, prev = [], [], []
-  for traj, _, br in rows:
+  for j, (traj, _, br) in enumerate(rows):
     metas.append(pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
@@ -297,6 +305,8 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None) -> tuple[model.Batc
       pv = np.full((f_pad,), -1, np.int32)  # frames past the trajectory: never referenced
       n = min(len(traj['frames']), f_pad)
       pv[:n] = model.prev_primitives(traj['primitives'][:n])
+      if rngs is not None and job.run.prev_dropout > 0:
+        pv[:n][rngs[j].random(n) < job.run.prev_dropout] = -1
       prev.append(pv)
   iid = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
   msk = np.zeros_like(iid, bool)

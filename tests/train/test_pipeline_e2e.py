@@ -132,6 +132,18 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
   with_prev = float(loss(params, jax.tree.map(jnp.asarray, batch)))
   without = float(loss(params, jax.tree.map(jnp.asarray, batch._replace(prev=np.full_like(batch.prev, -1)))))
   assert np.isfinite(with_prev) and abs(with_prev - without) > 1e-5
+  # run.prev_dropout: a share of the frames blanked, the rest unchanged, the same at the same step
+  drop = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True),
+                                                  run=dict(OVR['run'], prev_dropout=0.5)))
+  tp = sequence.Template.build(tok, drop.model)
+  got = [training.build_batch(drop, tok, tp, ds, [0, 1], 0, 16)[0].prev for _ in range(2)]
+  np.testing.assert_array_equal(got[0], got[1])
+  kept = got[0] != -1
+  np.testing.assert_array_equal(got[0][kept], batch.prev[kept])
+  live = batch.prev != -1
+  assert 0 < (live & ~kept).sum() < live.sum()   # some blanked, not all
+  with pytest.raises(ValueError, match='prev_dropout=1'):
+    training.RunConfig(prev_dropout=1)
 
 
 def test_dagger_round_adds_expert_labelled_samples(runs):
