@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluate, evaluation, pipeline
+from experiments import evaluate, evaluation
 from navid_jax import train_state as ts
 from navid_jax.config import get_config
 from sim import geodesic, metrics
