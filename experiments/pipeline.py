@@ -188,6 +188,11 @@ def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_br
   cut = lambda x: list(x) if len(x) <= max_answer else list(x[:max_answer - 1]) + [x[-1]]
   for t, p, a, *aw in branches:
     br = (t, p, cut(a), *[cut(x) for x in aw])   # optional per-token weights cut alike
+    alone = sequence.packed_length(tp, [(t, len(p), len(br[2]))])
+    if alone > length:
+      raise ValueError(f'a query branch at frame {t} needs {alone} tokens, over the pack length '
+                       f'{length} (run.pack_len): raise run.pack_len, or lower model.history_grid '
+                       f'or model.history_capacity')
     trial = cur + [br]
     if cur and (len(trial) > max_branches or
                 sequence.packed_length(tp, [(x[0], len(x[1]), len(x[2])) for x in trial]) > length):

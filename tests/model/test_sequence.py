@@ -145,6 +145,16 @@ def test_ablation_switches_change_the_template(setup):
   assert (one.nh, base.nh, four.nh) == (2, 5, 17)  # + the context token
 
 
+def test_a_branch_over_the_pack_length_names_run_pack_len(setup):
+  from experiments import pipeline
+  tp, branches = setup[3], setup[4]
+  packs = pipeline.make_packs(branches, tp, LEN, 2, 16)
+  assert len(packs) == 2   # 3 branches, at most 2 a pack
+  need = sequence.packed_length(tp, [(7, len(branches[2][1]), len(branches[2][2]))])
+  with pytest.raises(ValueError, match=rf'frame 7 needs {need} tokens, over the pack length {need - 1} \(run.pack_len\)'):
+    pipeline.make_packs(branches[2:], tp, need - 1, 2, 16)
+
+
 def test_answer_weights_reweight_token_losses(setup):
   tok, cfg, params, tp, branches, frames, ids, msk = setup
   t, p, a = branches[1]
