@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, sequence, sharding
+from navid_jax import actions, model, sequence, sharding
 from navid_jax.config import NaVidConfig
 from sim import env as env_lib
 from sim import episodes as ep_lib
@@ -303,8 +303,7 @@ def expert_agreement(roll: dict) -> dict:
   majority = lambda x: np.unique(x, return_counts=True)[1].max()
   out = dict(agree=float(np.mean(lab == mod)), agree_prior=float(majority(lab) / n), agree_queries=n)
   if with_prev:
-    prims = np.asarray(roll['primitives'])
-    prev = np.concatenate([np.full(prims.shape[:-1] + (1,), -1), prims[..., :-1]], axis=-1)[q]
+    prev = model.prev_primitives(roll['primitives'])[q]   # the one shift the model's input uses
     out['agree_prev_prior'] = float(sum(majority(lab[prev == v]) for v in np.unique(prev)) / n)
   return out
 
