@@ -37,9 +37,26 @@ class Worlds(NamedTuple):
   qa: list[list[tuple[str, str]]]  # scene-QA pairs per world (co-training)
 
 
+_BLOCK = 64  # episodes per world-building call: one compiled shape for every count
+
+
 @functools.lru_cache(maxsize=None)
 def _make_batch_fn(scfg: SimConfig, seed: int):
   return jax.jit(jax.vmap(lambda s, i: ep_lib.make_episode(s, i, scfg, seed)))
+
+
+def _make_blocks(split: str, idx: np.ndarray, scfg: SimConfig, seed: int):
+  """make_episode over raw indices `idx`, in calls of exactly _BLOCK episodes (the last
+  one padded with its own last index and cut back), so any count shares one compile."""
+  fn, n = _make_batch_fn(scfg, seed), len(idx)
+  sid = jnp.full((_BLOCK,), ep_lib.split_id(split), jnp.int32)
+  parts = []
+  for s in range(0, n, _BLOCK):
+    blk = np.asarray(idx[s:s + _BLOCK], np.int32)
+    k = len(blk)
+    blk = np.concatenate([blk, np.full(_BLOCK - k, blk[-1], np.int32)])
+    parts.append(jax.tree.map(lambda x, k=k: x[:k], fn(sid, jnp.asarray(blk))))
+  return parts[0] if len(parts) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
 @functools.lru_cache(maxsize=None)
@@ -47,14 +64,12 @@ def _valid_raw(split: str, n: int, scfg: SimConfig, seed: int) -> tuple[int, ...
   """The first n raw episode indices of `split` whose sampled episode is valid (the
   sampler marks an episode invalid when its scene offers no acceptable start/goal)."""
   out: list[int] = []
-  fn, block = _make_batch_fn(scfg, seed), 64
   start = 0
   while len(out) < n:
-    idx = jnp.arange(start, start + block, dtype=jnp.int32)
-    _, eps = fn(jnp.full((block,), ep_lib.split_id(split), jnp.int32), idx)
+    _, eps = _make_blocks(split, np.arange(start, start + _BLOCK), scfg, seed)
     out += [start + i for i in np.nonzero(np.asarray(eps.valid))[0]]
-    start += block
-    if start > 64 * max(n, 16):
+    start += _BLOCK
+    if start > _BLOCK * max(n, 16):
       raise RuntimeError(f'split {split!r}: fewer than {n} valid episodes in the first {start} indices')
   return tuple(out[:n])
 
@@ -67,9 +82,7 @@ def worlds(split: str, indices: Sequence[int], scfg: SimConfig, seed: int = 0, q
   if len(indices) == 0 or min(indices) < 0:
     raise ValueError(f'indices must be a non-empty list of ints >= 0, got {list(indices)[:8]}')
   raw = _valid_raw(split, int(max(indices)) + 1, scfg, seed)
-  idx = jnp.asarray(np.asarray([raw[i] for i in indices], np.int32))
-  sid = jnp.full(idx.shape, ep_lib.split_id(split), jnp.int32)
-  scenes, eps = _make_batch_fn(scfg, seed)(sid, idx)
+  scenes, eps = _make_blocks(split, np.asarray([raw[i] for i in indices], np.int32), scfg, seed)
   s_np, e_np = jax.device_get((scenes, eps))
   texts, qas = [], []
   for b in range(len(indices)):

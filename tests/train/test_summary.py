@@ -83,6 +83,19 @@ def test_trajectory_summaries(monkeypatch):
     summaries.describe_trajectories(pparams, pcfg, tok, frames, [5, 3])
 
 
+def test_worlds_any_count_one_compile():
+  """pipeline.worlds builds episodes in fixed blocks of 64 (one compiled shape for every
+  count): a world is the same whether built alone, in a pair or past a block boundary."""
+  scfg = get_sim_config('tiny', max_steps=60)
+  many = pipeline.worlds('val_seen', list(range(66)), scfg)
+  few = pipeline.worlds('val_seen', [65, 0], scfg)
+  assert few.texts == [many.texts[65], many.texts[0]]
+  for a, b in zip(jax.tree.leaves((few.scenes, few.episodes)), jax.tree.leaves((many.scenes, many.episodes))):
+    assert a.shape[0] == 2 and b.shape[0] == 66
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[[65, 0]])
+  assert pipeline._make_batch_fn(scfg, 0)._cache_size() == 1
+
+
 def test_landmarks_of_the_route():
   """Every landmark of the reference route is named, with its colour, by the reference
   instruction itself; matching is by whole words."""
