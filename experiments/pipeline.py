@@ -26,6 +26,7 @@ from navid_jax.config import NaVidConfig
 from sim import env as env_lib
 from sim import episodes as ep_lib
 from sim import expert as expert_lib
+from sim import config as sim_config
 from sim import geodesic, instructions, mjcf
 from sim.config import SimConfig
 
@@ -239,7 +240,8 @@ def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig)
 @functools.lru_cache(maxsize=None)
 def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
   """The jitted rollout of `rollout_agent`; beta is a traced argument (one compile for
-  every DAgger round). Without keep_frames the frames stay on the device (not returned)."""
+  every DAgger round, and for training's evaluation and agreement rollouts, beta 0 and 1).
+  Without keep_frames the frames stay on the device (not returned)."""
   mx, step, observe, expert_setup, expert = _world_fns(scfg)
   cfg = ag.cfg
 
@@ -248,8 +250,8 @@ def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
     occ, fields = expert_setup(scenes, eps)
     b = eps.start.shape[0]
 
-    def body(c, k):
-      state, ast, idx = c
+    def body(c, kt):
+      (state, ast, idx), (k, t) = c, kt
       frame = observe(state)
       label, _ = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
       k1, k2 = jax.random.split(k)
@@ -257,18 +259,20 @@ def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
       forced = jnp.where(use_expert, label, -1)
       ast, prim, info = ag.act_fn(params, ast, frame, k2, forced)
       live = ~state.done
-      prim = jnp.where(live, prim, 0)
+      # a dead world idles; at the step cap every live one stops (VLN-CE's forced stop, as
+      # `experiments.evaluation` rolls out)
+      prim = jnp.where(live & (t < scfg.max_steps - 1), prim, sim_config.STOP).astype(jnp.int32)
       _, idx = expert(occ, fields, eps, state.pose, idx)
       state = step(state, prim)
       return (state, ast, idx), (frame, prim, live, info.queried & live, label, info.action)
 
     keys = jax.random.split(key, scfg.max_steps)
     (state, _, _), (frames, prims, live, queried, labels, model_act) = jax.lax.scan(
-        body, (state, ast, jnp.zeros((b,), jnp.int32)), keys)
+        body, (state, ast, jnp.zeros((b,), jnp.int32)), (keys, jnp.arange(scfg.max_steps)))
     metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     out = dict(primitives=sw(prims), valid=sw(live), queried=sw(queried),
-               labels=sw(labels), model_actions=sw(model_act), metrics=metrics)
+               labels=sw(labels), model_actions=sw(model_act), metrics=metrics, steps=state.t)
     return dict(out, frames=sw(frames)) if keep_frames else out
   return jax.jit(run)
 
@@ -277,7 +281,8 @@ def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: 
                   mesh=None, keep_frames: bool = True) -> dict:
   """Run the agent (expert mixing with prob. beta) in the worlds for scfg.max_steps steps.
   Returns numpy: frames (unless not keep_frames), primitives, valid, queried, labels
-  (expert action index at every step), model_actions, metrics (per world), metrics_mean
+  (expert action index at every step), model_actions, steps (per world; the step cap
+  forces a stop), metrics (per world, at the sim's success radius), metrics_mean
   (reduced on device). `mesh`: worlds and agent states split over its devices, params
   placed by the sharding rules."""
   tok = ag.tok

@@ -335,22 +335,18 @@ def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
 
 def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mesh=None,
              w_train: pipeline.Worlds | None = None) -> dict:
-  """SR/SPL/NE/OS/TL/nDTW at the sim's success radius, with the evaluator's rollout
-  (`experiments.evaluation`: metrics only, no frames copied to the host); with
+  """SR/SPL/NE/OS/TL/nDTW at the sim's success radius of the agent driving the worlds
+  (`pipeline.rollout_agent` with beta 0, metrics only, no frames copied to the host); with
   run.eval_agreement also `agree` / `agree_prior` / `agree_prev_prior`
-  (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving),
-  and given `w_train` (training episodes) `agree_train` / `agree_train_prior` /
-  `agree_train_prev_prior` the same way on those."""
-  from experiments import evaluation  # it imports this module
+  (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving,
+  beta 1: the same compiled rollout), and given `w_train` (training episodes)
+  `agree_train` / `agree_train_prior` / `agree_train_prev_prior` the same way on those."""
   ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
-  policy = evaluation.Policy('navid', 'agent', ag, params)
-  keys = jax.random.split(key, len(w.texts))
-  out, _, _ = evaluation.rollout(policy, w, job.sim, key, keys)
-  per = out['metrics'][evaluation.rkey(job.sim.success_radius)]
-  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in per.items()}
+  roll = pipeline.rollout_agent(ag, params, w, job.sim, key, beta=0.0, mesh=mesh, keep_frames=False)
+  m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
   res = dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
-             ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(out['steps'])),
-             **action_shares(out['actions'][out['queried']], job.model.actions))
+             ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(roll['steps'])),
+             **action_shares(roll['model_actions'][roll['queried']], job.model.actions))
   if job.run.eval_agreement:
     roll = pipeline.rollout_agent(ag, params, w, job.sim, jax.random.fold_in(key, 1), beta=1.0,
                                   mesh=mesh, keep_frames=False)

@@ -146,6 +146,32 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
     training.RunConfig(prev_dropout=1)
 
 
+def test_training_evaluation_equals_the_evaluator(runs):
+  """Training evaluates with the DAgger collector's rollout (beta 0: one compile with the
+  agreement rollout, beta 1); its metrics are the evaluator's (`experiments.evaluation`,
+  forced stop at the cap included) on the same worlds and checkpoint."""
+  from experiments import evaluation
+  from navid_jax import agent as agent_lib
+  _, b, _, res_b, _ = runs
+  job = _job(b)
+  tok = train_state.load_tokenizer(b)
+  tmpl = train_state.abstract_train_state(job.model, job.train)
+  state, _ = train_state.restore_latest(b, tmpl)
+  w = pipeline.worlds(job.run.eval_split, list(range(job.run.eval_episodes)), job.sim, job.run.seed)
+  ag = training.agent_for(job.model, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  key = jax.random.key(4)
+  out, _, _ = evaluation.rollout(evaluation.Policy('navid', 'agent', ag, state.params), w, job.sim, key,
+                                 jax.random.split(key, len(w.texts)))
+  per = out['metrics'][evaluation.rkey(job.sim.success_radius)]
+  want = dict(sr='success', spl='spl', ne='ne', os='oracle_success', tl='tl', ndtw='ndtw')
+  for k, m in want.items():
+    np.testing.assert_allclose(res_b[k], np.mean(np.asarray(per[m], np.float64)), rtol=1e-5, atol=1e-6, err_msg=k)
+  assert res_b['steps'] == np.mean(out['steps'])
+  roll = pipeline.rollout_agent(ag, state.params, w, job.sim, key, keep_frames=False)   # compiled already
+  np.testing.assert_array_equal(roll['steps'], out['steps'])
+  np.testing.assert_array_equal(roll['primitives'], out['primitives'])
+
+
 def test_dagger_round_adds_expert_labelled_samples(runs):
   a, *_ = runs
   job = _job(a)
