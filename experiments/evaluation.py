@@ -313,7 +313,7 @@ def _rollout_fn(scfg: SimConfig, kind: str, agent, stop_prob: float, n_rec: int,
         prim = jnp.full((b,), sim_config.FORWARD, jnp.int32)
       else:
         prim = _random_prims(keys_B, t, stop_prob)
-      prim = jnp.where((t >= T - 1) | ~live, sim_config.STOP, prim).astype(jnp.int32)
+      prim = pipeline.executed(prim, live, t, scfg)
       if n_rec == 0:
         rec = jnp.zeros((0, scfg.image_size, scfg.image_size, 3), jnp.uint8)
       else:

@@ -26,9 +26,8 @@ from navid_jax.config import NaVidConfig
 from sim import env as env_lib
 from sim import episodes as ep_lib
 from sim import expert as expert_lib
-from sim import config as sim_config
 from sim import geodesic, instructions, mjcf
-from sim.config import SimConfig
+from sim.config import STOP, SimConfig
 
 
 class Worlds(NamedTuple):
@@ -92,6 +91,12 @@ def worlds(split: str, indices: Sequence[int], scfg: SimConfig, seed: int = 0, q
     texts.append(instructions.instruction(sc, ep))
     qas.append(instructions.scene_qa(sc, ep) if qa else [])
   return Worlds(scenes, eps, texts, qas)
+
+
+def executed(prim, live, t, scfg: SimConfig):
+  """The primitive a rollout executes at step t: a finished world idles (STOP), and at the
+  step cap every live one stops (VLN-CE's forced stop). One rule for every rollout."""
+  return jnp.where(live & (t < scfg.max_steps - 1), prim, STOP).astype(jnp.int32)
 
 
 def _world_fns(scfg: SimConfig):
@@ -259,9 +264,7 @@ def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
       forced = jnp.where(use_expert, label, -1)
       ast, prim, info = ag.act_fn(params, ast, frame, k2, forced)
       live = ~state.done
-      # a dead world idles; at the step cap every live one stops (VLN-CE's forced stop, as
-      # `experiments.evaluation` rolls out)
-      prim = jnp.where(live & (t < scfg.max_steps - 1), prim, sim_config.STOP).astype(jnp.int32)
+      prim = executed(prim, live, t, scfg)
       _, idx = expert(occ, fields, eps, state.pose, idx)
       state = step(state, prim)
       return (state, ast, idx), (frame, prim, live, info.queried & live, label, info.action)
