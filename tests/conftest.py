@@ -11,13 +11,23 @@ jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
 jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0)
 
 
-# Modules by their cost on a cold 2-core CI machine (compiles dominate), largest first.
-# With `-n 2 --dist loadscope` each module is one unit of work handed out in collection
-# order: the long ones go first so that no worker starts one of them last, alone.
-_HEAVY_FIRST = ('train/test_pipeline_e2e.py', 'shard/test_sharding.py', 'train/test_evaluate.py',
-                'agent/test_agent.py', 'train/test_bench_train.py', 'train/test_seq2seq.py',
-                'world/test_expert.py', 'agent/test_bench_agent.py', 'world/test_benchmark.py',
-                'serve/test_serve.py')
+# Modules by their cost on a cold 2-core CI machine (compiles dominate), largest first
+# (measured with `--durations=0`, 2026-12-14). With `-n 2 --dist loadscope` each module is
+# one unit of work handed out in collection order: the long ones go first so that no
+# worker starts one of them last, alone.
+_HEAVY_FIRST = ('train/test_pipeline_e2e.py', 'shard/test_sharding.py', 'agent/test_agent.py',
+                'train/test_evaluate.py', 'train/test_bench_train.py', 'model/test_llm.py',
+                'train/test_train_state.py', 'train/test_seq2seq.py', 'model/test_attention.py',
+                'world/test_env.py', 'world/test_render.py', 'model/test_vision.py',
+                'serve/test_serve.py', 'world/test_expert.py', 'agent/test_bench_agent.py',
+                'world/test_benchmark.py')
+
+
+def pytest_configure(config):
+  # pytest-xdist >= 3.6 re-sorts loadscope's modules by their number of tests, which put the
+  # 65 quick tests of test_actions first and the e2e module in the middle; keep our order.
+  if hasattr(config.option, 'loadscopereorder'):
+    config.option.loadscopereorder = False
 
 
 def _rank(item) -> int:

@@ -88,7 +88,8 @@ def test_loss_falls_on_collected_data(runs):
   from navid_jax import sequence
   tp = sequence.Template.build(tok, job.model)
   ds = data.Dataset(os.path.join(a, 'data'))
-  batch, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0)
+  # frames padded as the runs pad them (frame_pad): the runs' compiled step serves this batch
+  batch, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0, training.frame_pad(job, ds))
   state = train_state.init_train_state(jax.random.key(0), job.model, job.train)
   step = train_state.jit_train_step(job.model, job.train)   # the runs' step: compiled already
   losses = []
