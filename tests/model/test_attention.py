@@ -8,15 +8,15 @@ import pytest
 from navid_jax import layers
 
 
-def _qkv(key, b, t, s, n, k, h, dtype):
-  kq, kk, kv = jax.random.split(key, 3)
-  return (jax.random.normal(kq, (b, t, n, h), jnp.float32).astype(dtype),
-          jax.random.normal(kk, (b, s, k, h), jnp.float32).astype(dtype),
-          jax.random.normal(kv, (b, s, k, h), jnp.float32).astype(dtype))
+def _qkv(seed, b, t, s, n, k, h, dtype):
+  # numpy draws: eager jax.random compiles a program per shape (seconds each on a busy CI core)
+  rng = np.random.default_rng(seed)
+  return tuple(jnp.asarray(rng.standard_normal(shape, np.float32).astype(dtype))
+               for shape in ((b, t, n, h), (b, s, k, h), (b, s, k, h)))
 
 
 def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
-  q, k, v = _qkv(jax.random.key(0), 1, 4, 4, 2, 1, 8, jnp.bfloat16)
+  q, k, v = _qkv(0, 1, 4, 4, 2, 1, 8, jnp.bfloat16)
   want = 'cudnn' if jax.default_backend() == 'gpu' else 'xla'
   monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
   assert layers.attention_impl(q, k, v) == want    # the default is auto
@@ -28,7 +28,7 @@ def test_auto_is_xla_off_gpu_and_bad_choices_are_named(monkeypatch):
   with pytest.raises(ValueError, match=r"NAVID_ATTENTION='flash' unknown; expected one of"):
     layers.attention(q, k, v)
   monkeypatch.setenv(layers.ATTENTION_ENV, 'cudnn')
-  q3, k3, v3 = _qkv(jax.random.key(0), 1, 3, 5, 2, 1, 8, jnp.float32)
+  q3, k3, v3 = _qkv(0, 1, 3, 5, 2, 1, 8, jnp.float32)
   with pytest.raises(ValueError, match='NAVID_ATTENTION=cudnn cannot run here: '):
     layers.attention(q3, k3, v3, jnp.ones((3, 5), bool))
   monkeypatch.setenv(layers.ATTENTION_ENV, 'auto')
@@ -44,19 +44,21 @@ def test_pad_to_even_leaves_the_attention_unchanged(t, s, masked):
   unpadded attention, here both through the XLA path; the padded key is never attended.
   At full fp32 matmul precision: a GPU's default (TF32) rounds the two shapes' products
   differently, by ~6e-4 (seen on an H100), which is not what this test is about."""
-  q, kk, v = _qkv(jax.random.key(t + s), 2, t, s, 4, 2, 8, jnp.float32)
+  q, kk, v = _qkv(t + s, 2, t, s, 4, 2, 8, jnp.float32)
   mask = jnp.asarray(np.random.default_rng(t).random((2, t, s)) > 0.3) if masked else None
-  q2, k2, v2, m2 = layers.pad_to_even(q, kk, v, mask)
+  q2, k2, v2, m2 = jax.jit(layers.pad_to_even)(q, kk, v, mask)  # jitted: one compile, not one per op
   assert q2.shape[1] % 2 == 0 and k2.shape[1] % 2 == 0 and m2.shape[1:] == (q2.shape[1], k2.shape[1])
-  assert not bool(m2[:, :, s:].any()) and not bool(m2[:, t:].any())
+  m2 = np.asarray(m2)
+  assert not m2[:, :, s:].any() and not m2[:, t:].any()
   with jax.default_matmul_precision('highest'):
-    got = layers.attention(q2, k2, v2, m2)[:, :t]
-    want = layers.attention(q, kk, v, mask)
+    att = jax.jit(layers.attention)
+    got = att(q2, k2, v2, m2)[:, :t]
+    want = att(q, kk, v, mask)
   np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
 
 
 def _case(t, s, n, k, h, masked):
-  q, kk, v = _qkv(jax.random.key(t * 7 + s), 2, t, s, n, k, h, jnp.bfloat16)
+  q, kk, v = _qkv(t * 7 + s, 2, t, s, n, k, h, jnp.bfloat16)
   mask = None
   if masked:
     rng = np.random.default_rng(t)
