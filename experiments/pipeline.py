@@ -230,14 +230,18 @@ def _expert_merged(step, expert, occ, fields, eps, state, idx, cfg: NaVidConfig)
   expert (looking ahead in copies of the env) keeps choosing it, at most M -> action index."""
   m = cfg.actions.max_primitives
   first, idx1 = expert(occ, fields, eps, state.pose, idx)
-  count = jnp.ones_like(first)
-  same = first != 0
-  s, ix = state, idx1
-  for _ in range(m - 1):
-    s = step(s, first)                       # continue the run in a copy of the env
+
+  def ahead(c, _):                           # continue the run in a copy of the env
+    s, ix, same, count = c
+    s = step(s, first)
     nxt, ix = expert(occ, fields, eps, s.pose, ix)
     same = same & (nxt == first)
-    count = count + same.astype(count.dtype)
+    return (s, ix, same, count + same.astype(count.dtype)), None
+
+  # a loop, not M - 1 unrolled copies: the physics step (the costliest thing to compile in
+  # every rollout that labels) is traced once however many primitives an action merges
+  (_, _, _, count), _ = jax.lax.scan(ahead, (state, idx1, first != 0, jnp.ones_like(first)), None,
+                                     length=m - 1)
   index = jnp.where(first == 0, 0, 1 + (first - 1) * m + (count - 1))
   return index.astype(jnp.int32), idx1
 
@@ -258,16 +262,15 @@ def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
     def body(c, kt):
       (state, ast, idx), (k, t) = c, kt
       frame = observe(state)
-      label, _ = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
+      label, idx_next = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
       k1, k2 = jax.random.split(k)
       use_expert = jax.random.uniform(k1, (b,)) < beta
       forced = jnp.where(use_expert, label, -1)
       ast, prim, info = ag.act_fn(params, ast, frame, k2, forced)
       live = ~state.done
       prim = executed(prim, live, t, scfg)
-      _, idx = expert(occ, fields, eps, state.pose, idx)
       state = step(state, prim)
-      return (state, ast, idx), (frame, prim, live, info.queried & live, label, info.action)
+      return (state, ast, idx_next), (frame, prim, live, info.queried & live, label, info.action)
 
     keys = jax.random.split(key, scfg.max_steps)
     (state, _, _), (frames, prims, live, queried, labels, model_act) = jax.lax.scan(
@@ -349,8 +352,7 @@ def _replay_fn(scfg: SimConfig, cfg: NaVidConfig):
 
     def body(c, p):
       state, idx = c
-      label, _ = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
-      _, idx = expert(occ, fields, eps, state.pose, idx)
+      label, idx = _expert_merged(step, expert, occ, fields, eps, state, idx, cfg)
       return (step(state, p), idx), label
 
     _, labels = jax.lax.scan(body, (state, jnp.zeros(prims_BT.shape[:1], jnp.int32)), prims_BT.T)

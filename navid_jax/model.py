@@ -15,6 +15,7 @@ to, row 0 at an episode's first frame). Per frame:
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -33,8 +34,10 @@ def _projector(cfg: NaVidConfig, dtype=jnp.float32) -> GeluMLP:
   return GeluMLP(hidden=cfg.llm.width, out=cfg.llm.width, dtype=dtype)
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def init_params(key: jax.Array, cfg: NaVidConfig) -> Params:
-  """Random fp32 parameters of the whole model."""
+  """Random fp32 parameters of the whole model (jitted: one compile, which the persistent
+  cache keeps, instead of a couple of hundred eager initialiser ops)."""
   kv, kq, kc, kp, kl = jax.random.split(key, 5)
   dv = cfg.vision.width
   params = {

@@ -1,4 +1,4 @@
-"""`python -m experiments.plots by-length`: SR-by-length bars from evaluate's results.json."""
+"""`python -m experiments.plots`: SR-by-length bars, SR against steps and tokens per frame."""
 import json
 
 import numpy as np
@@ -70,3 +70,66 @@ def test_bin_labels_and_training_curves(tmp_path):
   img = np.asarray(Image.open(png).convert('RGB'))
   assert img.shape == (360, 640, 3) and (img == plots.COLOURS[0]).all(-1).any() and (img == plots.COLOURS[1]).all(-1).any()
   assert not list(tmp_path.glob('*.tmp.png'))
+
+
+def _log(path, evals):
+  with open(path, 'w') as f:
+    f.write(json.dumps(dict(step=1, loss=5.0)) + '\n')
+    for step, ev in evals:
+      f.write(json.dumps(dict(step=step, eval=ev)) + '\n')
+  return str(path)
+
+
+def _evaluated(path, sr, n, step=None, split='val_unseen'):
+  path.write_text(json.dumps({'policy': 'p', 'source': None if step is None else {'step': step},
+                              'splits': {split: {'radius': {'1.0': {'success': sr, 'episodes': n}}}}}))
+  return str(path)
+
+
+def test_by_step_points_and_levels(tmp_path):
+  log = _log(tmp_path / 'log.jsonl', [(100, dict(sr=0.25, episodes=8, agree=0.5, agree_queries=40)),
+                                      (200, dict(sr=0.5, episodes=8))])
+  pts = plots.log_points(log)
+  assert [(p['x'], p['y'], p['n']) for p in pts] == [(100, 0.25, 8), (200, 0.5, 8)]
+  assert (pts[0]['lo'], pts[0]['hi']) == pytest.approx(metrics.wilson_interval(2, 8))
+  assert [p['x'] for p in plots.log_points(log, 'agree')] == [100]   # the record with agreement only
+  at = _evaluated(tmp_path / 'r.json', 0.75, 8, step=300)
+  assert plots.results_point(at, 'val_unseen', 1.0)['x'] == 300
+  base = _evaluated(tmp_path / 'b.json', 0.125, 8)
+  out = tmp_path / 'steps.png'
+  assert plots.main(['by-step', '--out', str(out), f'run={log}', f'run={at}', '--level', f'fwd={base}']) == 0
+  img = np.asarray(Image.open(out).convert('RGB'))
+  assert img.shape == (420, 900, 3)
+  # ymax: the highest whisker (Wilson hi of 6/8, about 0.95) -> the axis runs to 100%
+  left, right, top, bottom = 60, 20, 30, 90
+  Y = lambda v: int(round(420 - bottom - (420 - bottom - top) * v))
+  X = lambda s: left + (900 - left - right) * (s - 90) / 220    # x 100..300 padded by 5% of 200
+  for s, v in ((100, 0.25), (200, 0.5), (300, 0.75)):            # each point a marker of the series' colour
+    assert tuple(img[Y(v), int(round(X(s)))]) == plots.COLOURS[0], (s, v)
+  assert (img[Y(0.125), left + 2:900 - right - 2] == plots.COLOURS[1]).all(-1).mean() > 0.3   # dashed level
+  assert not list(tmp_path.glob('*.tmp.png'))
+
+
+def test_tokens_figure_and_errors(tmp_path, capsys):
+  a = _log(tmp_path / 'a.jsonl', [(600, dict(agree=0.25, agree_queries=100))])
+  b = _log(tmp_path / 'b.jsonl', [(300, dict(agree=0.2, agree_queries=100)), (600, dict(agree=0.5, agree_queries=100))])
+  out = str(tmp_path / 't.png')
+  assert plots.main(['tokens', '--metric', 'agree', '--out', out, f'1={a}', f'4={b}']) == 0
+  img = np.asarray(Image.open(out).convert('RGB'))
+  left, right, top, bottom = 60, 20, 30, 90
+  Y = lambda v: int(round(420 - bottom - (420 - bottom - top) * v / 1.0))   # hi of 0.5 over 100 -> ymax 1.0
+  assert tuple(img[Y(0.5), 900 - right - int(round(0.05 / 1.1 * (900 - left - right)))]) == plots.COLOURS[0]  # last eval
+  base = _evaluated(tmp_path / 'b.json', 0.1, 8)
+  noeval = _log(tmp_path / 'n.jsonl', [])
+  for args, msg in ((['by-step', f'x={base}'], 'pass it with --level'),
+                    (['by-step', f'x={noeval}'], 'no eval record'),
+                    (['by-step', '--metric', 'agree', f'x={base}'], 'SR only'),
+                    (['by-step', 'nolabel'], 'must look like LABEL=PATH'),
+                    (['by-step', '--metric', 'agree', f'x={a}', '--split', 'val_seen', '--level', f'f={base}'], "no split 'val_seen'"),
+                    (['tokens', f'four={a}', '--metric', 'agree'], 'tokens per frame (a number)'),
+                    (['tokens', f'0={a}', '--metric', 'agree'], 'log x axis'),
+                    (['by-step', f'x={tmp_path / "gone.jsonl"}'], 'gone.jsonl')):
+    assert plots.main([args[0], '--out', out] + args[1:]) == 2, args
+    assert msg in capsys.readouterr().err, args
+  with pytest.raises(ValueError, match='rate=1.5'):
+    plots._point(0, 1.5, 4)
