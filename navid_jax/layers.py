@@ -18,12 +18,24 @@ cuDNN (an error naming why where it cannot apply). The cuDNN path passed its GPU
 (tests/model/test_attention.py: forward and gradients against XLA, masks, GQA, rows with
 no allowed key) on an NVIDIA H100 on 2026-12-13; `navid_7b` prefill-1536 takes 42.8 ms
 with it against 56.3 ms with XLA (experiments/BENCHMARKS.md).
+
+Block-sparse attention (`block_mask`, then `attention` with the `BlockMask`): a packed
+training sequence lets each branch token see the prefix, its history window and its own
+branch, about a tenth of the T x T pairs. `block_mask` finds, for every block of query
+rows, the key blocks holding any allowed pair (at most K of them, K static), and
+`attention` computes each query block over only those keys, with the same function as
+above. Exact: where some query block needs more than K key blocks, `BlockMask.ok` is False
+and the dense path runs instead (`lax.cond`). Whether the packed forward uses it is
+$NAVID_PACKED_ATTENTION at trace time: `auto` (default: blocked on CPU, where XLA's dense
+path computes every pair; dense on GPU, where cuDNN's flash kernel is not yet compared
+with it), `dense` or `blocked`.
 """
 from __future__ import annotations
 
 import contextlib
 import os
-from typing import Any, Callable
+import math
+from typing import Any, Callable, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -33,6 +45,65 @@ Dtype = Any
 NEG_INF = -1e30
 ATTENTION_ENV = 'NAVID_ATTENTION'
 ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
+PACKED_ENV = 'NAVID_PACKED_ATTENTION'
+PACKED_IMPLS = ('auto', 'dense', 'blocked')
+
+
+class BlockMask(NamedTuple):
+  """A bool mask [B,T,S] with its block-sparse form (`block_mask`; the block size and K are
+  read from the shapes, so it passes through jit and remat as plain arrays)."""
+  dense: jax.Array   # bool [B,T,S], the mask itself (the fallback's)
+  idx: jax.Array     # int32 [B,nq,K]: the key blocks of each query block, needed ones first
+  mask: jax.Array    # bool [B,nq,block,K*block]: the mask over those keys (False off them)
+  ok: jax.Array      # bool []: every allowed pair lies in its query block's K key blocks
+
+
+def packed_blocked() -> bool:
+  """Whether the packed forward uses block-sparse attention ($NAVID_PACKED_ATTENTION)."""
+  choice = os.environ.get(PACKED_ENV, 'auto') or 'auto'
+  if choice not in PACKED_IMPLS:
+    raise ValueError(f'{PACKED_ENV}={choice!r} unknown; expected one of {PACKED_IMPLS}')
+  if choice == 'auto':
+    return jax.default_backend() == 'cpu'
+  return choice == 'blocked'
+
+
+def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None) -> BlockMask:
+  """The block-sparse form of a bool mask [B,T,S] (or [T,S]): blocks of `block` query rows
+  and key columns; each query block keeps at most `max_blocks` key blocks (all by default)."""
+  if block < 1:
+    raise ValueError(f'block must be >= 1, got {block}')
+  m = mask_BTS[None] if mask_BTS.ndim == 2 else mask_BTS
+  b, t, s = m.shape
+  nq, nk = math.ceil(t / block), math.ceil(s / block)
+  kb = nk if max_blocks is None else max(1, min(int(max_blocks), nk))
+  m = jnp.pad(m.astype(bool), ((0, 0), (0, nq * block - t), (0, nk * block - s)))
+  m5 = m.reshape(b, nq, block, nk, block)
+  need = m5.any(axis=(2, 4))                                         # [B,nq,nk]
+  ok = jnp.all(need.sum(-1) <= kb)
+  idx = jnp.argsort((~need).astype(jnp.int8), axis=-1, stable=True)[..., :kb].astype(jnp.int32)
+  kept = jnp.take_along_axis(need, idx, axis=-1)                     # [B,nq,K]
+  sub = jax.vmap(jax.vmap(lambda mq, i: mq[:, i]))(m5, idx)          # [B,nq,block,K,block]
+  sub = sub & kept[:, :, None, :, None]
+  return BlockMask(mask_BTS if mask_BTS.ndim == 3 else mask_BTS[None], idx,
+                   sub.reshape(b, nq, block, kb * block), ok)
+
+
+def _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm: BlockMask, scale):
+  """Each block of query rows over only its K key blocks (the dense function on each)."""
+  b, t, n, h = q_BTNH.shape
+  s, kh = k_BSKH.shape[1], k_BSKH.shape[2]
+  nq, block, kb = bm.mask.shape[1], bm.mask.shape[2], bm.idx.shape[-1]
+  nk = math.ceil(s / block)
+  idx = jnp.broadcast_to(bm.idx, (b,) + bm.idx.shape[1:])           # a [1,T,S] mask serves every row
+  sub = jnp.broadcast_to(bm.mask, (b,) + bm.mask.shape[1:])
+  pad = lambda x, m: jnp.pad(x, ((0, 0), (0, m - x.shape[1]), (0, 0), (0, 0)))
+  q = pad(q_BTNH, nq * block).reshape(b * nq, block, n, h)
+  take = jax.vmap(lambda x, i: x[i])                                 # [nk,...], [nq,K] -> [nq,K,...]
+  kv = [take(pad(x, nk * block).reshape(b, nk, block, kh, h), idx).reshape(b * nq, kb * block, kh, h)
+        for x in (k_BSKH, v_BSKH)]
+  out = attention(q, kv[0], kv[1], sub.reshape(b * nq, block, kb * block), scale)
+  return out.reshape(b, nq * block, n, h)[:, :t]
 
 
 def _cudnn_unfit(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array, lengths: bool = True) -> str:
@@ -88,8 +159,16 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
 
   q [B,T,N,H], k/v [B,S,K,H] with N a multiple of K (GQA; K == N is plain MHA),
   mask bool [B,T,S] or [T,S] (True = may attend) or None. Returns [B,T,N,H] in q's dtype.
-  A row whose mask is all False returns zeros (not NaN).
+  A row whose mask is all False returns zeros (not NaN). mask may be a `BlockMask`
+  (`block_mask`): the same result, computed over the allowed blocks only.
   """
+  if isinstance(mask_BTS, BlockMask):
+    bm = mask_BTS
+    if bm.dense.shape[1:] != (q_BTNH.shape[1], k_BSKH.shape[1]):
+      raise ValueError(f'BlockMask of a [{bm.dense.shape[1]},{bm.dense.shape[2]}] mask used for '
+                       f'T={q_BTNH.shape[1]} queries and S={k_BSKH.shape[1]} keys')
+    return jax.lax.cond(bm.ok, lambda: _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm, scale),
+                        lambda: attention(q_BTNH, k_BSKH, v_BSKH, bm.dense, scale))
   b, t, n, h = q_BTNH.shape
   k = k_BSKH.shape[2]
   if n % k:

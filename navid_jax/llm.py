@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navid_jax.config import LLMConfig
-from navid_jax.layers import RMSNorm, SwiGLU, apply_rope, attention, rope_tables
+from navid_jax.layers import BlockMask, RMSNorm, SwiGLU, apply_rope, attention, rope_tables
 
 Dtype = Any
 Params = dict[str, Any]
@@ -260,6 +260,8 @@ def _check_forward(cfg, embeds, positions, mask, cache, write_idx) -> None:
       if lo < -1 or hi > s:
         raise ValueError(f'write slot {lo if lo < -1 else hi} out of range: expected slots in '
                          f'[0, {s}) or -1/{s} for "do not write"')
+  if isinstance(mask, BlockMask):
+    mask = mask.dense
   ok = (mask.ndim == 3 and mask.shape[0] in (1, b) and tuple(mask.shape[1:]) == (t, s)) or \
        (mask.ndim == 2 and tuple(mask.shape) == (t, s))
   if not ok:

@@ -16,13 +16,14 @@ to, row 0 at an episode's first frame). Per frame:
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import llm, pooling, qformer, sequence, vision
+from navid_jax import layers, llm, pooling, qformer, sequence, vision
 from navid_jax.config import SPECIAL_TOKENS, NaVidConfig
 from navid_jax.layers import GeluMLP
 
@@ -141,9 +142,25 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
   """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
   emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+  if layers.packed_blocked():
+    mask = layers.block_mask(mask, ATTN_BLOCK, packed_key_blocks(cfg, ATTN_BLOCK))
   logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
                                   dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
   return logits, hidden
+
+
+ATTN_BLOCK = 32  # query/key block of the packed forward's block-sparse attention
+
+
+def packed_key_blocks(cfg: NaVidConfig, block: int) -> int:
+  """Key blocks each query block of a packed sequence keeps (`layers.block_mask`'s K): a
+  block may straddle two branches, so two history windows (prefix included) and one
+  branch (the current frame, the navigation prompt with the longest instruction, the
+  longest answer; about 200 tokens of prompt text allowed for), plus partial blocks at each
+  edge. A batch that needs more runs the dense path (exact either way)."""
+  window = 8 + (cfg.history_capacity + 1) * cfg.tokens_per_history_frame
+  branch = cfg.tokens_per_current_frame + 16 + 2 * cfg.max_instruction_len + cfg.max_answer_len + 192
+  return 2 * math.ceil(window / block) + math.ceil(branch / block) + 3
 
 
 class Batch(NamedTuple):

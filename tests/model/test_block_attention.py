@@ -1,0 +1,114 @@
+"""Block-sparse attention of packed sequences (`layers.block_mask`): the same attention as
+the dense mask, forward and gradients, on real packed masks; the dense fallback where a
+query block needs more key blocks than it keeps; the packed forward's switch."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from navid_jax import actions, layers, model, sequence
+from tests import helpers
+
+
+def _packed_mask(cfg, n_branches=3, frames=12):
+  tok = helpers.tokenizer()
+  tp = sequence.Template.build(tok, cfg)
+  ins = tok.encode_instruction(helpers.TEXTS[0], cfg.max_instruction_len)[:12]
+  rows = []
+  for r in range(2):
+    br = [(int(t), tp.nav_prompt(ins[:6 + r]), actions.answer_ids(tok, actions.action_from_index((int(t) + r) % 10)))
+          for t in np.linspace(r, frames - 1, n_branches)]
+    rows.append(sequence.pack_trajectory(tp, br))
+  n = max(len(m.ids) for m in rows)
+  rows = [sequence.pack_trajectory(tp, [(int(t), tp.nav_prompt(ins[:6 + r]),
+                                         actions.answer_ids(tok, actions.action_from_index((int(t) + r) % 10)))
+                                        for t in np.linspace(r, frames - 1, n_branches)], n + 7)
+          for r in range(2)]   # + 7 pad tokens: T not a multiple of the block
+  meta = sequence.stack(rows)
+  return np.asarray(sequence.attention_mask(meta, meta, cfg.history_capacity))
+
+
+def _qkv(t, n=4, k=2, h=8, seed=0):
+  rng = np.random.default_rng(seed)
+  return tuple(jnp.asarray(rng.standard_normal(s, np.float32)) for s in ((2, t, n, h), (2, t, k, h), (2, t, k, h)))
+
+
+@jax.jit
+def _both(q, k, v, mask, bm):
+  f = lambda m: lambda q, k, v: jnp.sum(jnp.sin(layers.attention(q, k, v, m)))
+  return [(jax.value_and_grad(f(m), argnums=(0, 1, 2))(q, k, v)) for m in (mask, bm)]
+
+
+def test_blocked_equals_dense_on_packed_masks_and_falls_back_exactly():
+  cfg, _ = helpers.tiny()
+  mask = _packed_mask(cfg)
+  t = mask.shape[-1]
+  q, k, v = _qkv(t)
+  need = np.pad(mask, ((0, 0), (0, -t % 16), (0, -t % 16))).reshape(2, -(-t // 16), 16, -(-t // 16), 16).any((2, 4))
+  kmax = int(need.sum(-1).max())
+  assert kmax < need.shape[-1] // 2          # sparse enough to be worth it
+  for keep, ok in ((kmax, True), (kmax - 1, False)):
+    bm = layers.block_mask(jnp.asarray(mask), 16, keep)
+    assert bool(bm.ok) == ok and bm.idx.shape == (2, need.shape[1], keep)
+    (vd, gd), (vb, gb) = _both(q, k, v, jnp.asarray(mask), bm)
+    np.testing.assert_allclose(vb, vd, rtol=1e-5)
+    for a, b in zip(gb, gd):
+      np.testing.assert_allclose(a, b, atol=2e-5)
+  # the kept blocks: every needed one, in key order, first
+  bm = layers.block_mask(jnp.asarray(mask), 16, kmax)
+  idx = np.asarray(bm.idx)
+  for r in range(2):
+    for i in range(need.shape[1]):
+      want = np.nonzero(need[r, i])[0]
+      np.testing.assert_array_equal(idx[r, i, :len(want)], want)
+  # a row with no allowed key (padding) gives zeros, as the dense path does
+  out = layers.attention(q, k, v, bm)
+  pad_rows = ~mask.any(-1)
+  assert pad_rows.any() and float(jnp.abs(out[jnp.asarray(pad_rows)]).max()) == 0.0
+
+
+def test_block_mask_checks_and_switch(monkeypatch):
+  mask = jnp.asarray(np.tril(np.ones((10, 10), bool)))
+  with pytest.raises(ValueError, match='block must be >= 1, got 0'):
+    layers.block_mask(mask, 0)
+  q, k, v = _qkv(10)
+  bm = layers.block_mask(mask, 4)                        # [T,S] accepted, all blocks kept
+  assert bm.dense.shape == (1, 10, 10) and bm.idx.shape == (1, 3, 3) and bool(bm.ok)
+  np.testing.assert_allclose(layers.attention(q, k, v, bm), layers.attention(q, k, v, mask), atol=1e-6)
+  with pytest.raises(ValueError, match=r'BlockMask of a \[10,10\] mask used for T=6 queries and S=6 keys'):
+    layers.attention(q[:, :6], k[:, :6], v[:, :6], bm)
+  monkeypatch.delenv(layers.PACKED_ENV, raising=False)
+  assert layers.packed_blocked() == (jax.default_backend() == 'cpu')
+  monkeypatch.setenv(layers.PACKED_ENV, 'dense')
+  assert not layers.packed_blocked()
+  monkeypatch.setenv(layers.PACKED_ENV, 'blocked')
+  assert layers.packed_blocked()
+  monkeypatch.setenv(layers.PACKED_ENV, 'sparse')
+  with pytest.raises(ValueError, match=r"NAVID_PACKED_ATTENTION='sparse' unknown; expected one of"):
+    layers.packed_blocked()
+
+
+def test_packed_forward_blocked_equals_dense(monkeypatch):
+  """The training forward is the same with either switch (gradients: the attention-level
+  test above); the tiny config's key-block budget holds this packed batch (no fallback)."""
+  cfg, params = helpers.tiny()
+  tok = helpers.tokenizer()
+  tp = sequence.Template.build(tok, cfg)
+  ins = tok.encode_instruction(helpers.TEXTS[1], cfg.max_instruction_len)
+  f = 10
+  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 9)]
+  meta = sequence.stack([sequence.pack_trajectory(tp, br)])
+  mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+  assert bool(layers.block_mask(mask, model.ATTN_BLOCK, model.packed_key_blocks(cfg, model.ATTN_BLOCK)).ok)
+  frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
+  ids, msk = helpers.instruction_arrays(cfg, [ins])
+  hist, cur = model.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
+  got = {}
+  for impl in ('dense', 'blocked'):
+    monkeypatch.setenv(layers.PACKED_ENV, impl)
+    fwd = lambda h, c: model.forward_sequence(params, cfg, meta, h, c)[0]
+    got[impl] = jax.jit(fwd)(hist, cur)
+    # wired: the blocked forward holds the lax.cond of blocked-or-dense, one per LLM layer
+    assert str(jax.make_jaxpr(fwd)(hist, cur)).count(' cond[') == (cfg.llm.depth if impl == 'blocked' else 0)
+  real = np.asarray(meta.kind) != sequence.PAD
+  np.testing.assert_allclose(np.asarray(got['blocked'])[real], np.asarray(got['dense'])[real], atol=2e-5)
