@@ -142,8 +142,9 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
   """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
   emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  if layers.packed_blocked():
-    mask = layers.block_mask(mask, ATTN_BLOCK, packed_key_blocks(cfg, ATTN_BLOCK))
+  kb = packed_key_blocks(cfg, ATTN_BLOCK)
+  if layers.packed_blocked() and kb < math.ceil(mask.shape[-1] / ATTN_BLOCK):  # else nothing to skip
+    mask = layers.block_mask(mask, ATTN_BLOCK, kb)
   logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
                                   dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
   return logits, hidden

@@ -96,10 +96,14 @@ def test_packed_forward_blocked_equals_dense(monkeypatch):
   tp = sequence.Template.build(tok, cfg)
   ins = tok.encode_instruction(helpers.TEXTS[1], cfg.max_instruction_len)
   f = 10
-  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 9)]
+  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 3, 6, 9)]
   meta = sequence.stack([sequence.pack_trajectory(tp, br)])
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  assert bool(layers.block_mask(mask, model.ATTN_BLOCK, model.packed_key_blocks(cfg, model.ATTN_BLOCK)).ok)
+  kb = model.packed_key_blocks(cfg, model.ATTN_BLOCK)
+  assert kb < mask.shape[-1] // model.ATTN_BLOCK             # long enough for blocks to be skipped
+  assert bool(layers.block_mask(mask, model.ATTN_BLOCK, kb).ok)
+  short = sequence.stack([sequence.pack_trajectory(tp, br[:1])])   # one branch: K covers it all
+  assert kb >= -(-short.ids.shape[-1] // model.ATTN_BLOCK)
   frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
   ids, msk = helpers.instruction_arrays(cfg, [ins])
   hist, cur = model.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
@@ -110,5 +114,8 @@ def test_packed_forward_blocked_equals_dense(monkeypatch):
     got[impl] = jax.jit(fwd)(hist, cur)
     # wired: the blocked forward holds the lax.cond of blocked-or-dense, one per LLM layer
     assert str(jax.make_jaxpr(fwd)(hist, cur)).count(' cond[') == (cfg.llm.depth if impl == 'blocked' else 0)
+  # a sequence that K blocks cover whole stays dense: the blocks would skip nothing
+  h1, c1 = hist[:, :1], cur[:, :1]
+  assert ' cond[' not in str(jax.make_jaxpr(lambda h, c: model.forward_sequence(params, cfg, short, h, c)[0])(h1, c1))
   real = np.asarray(meta.kind) != sequence.PAD
   np.testing.assert_allclose(np.asarray(got['blocked'])[real], np.asarray(got['dense'])[real], atol=2e-5)
