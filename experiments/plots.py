@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -204,7 +205,6 @@ def _labelled(items: list[str]) -> list[tuple[str, str]]:
 def line_png(series: list[tuple[str, list[dict]]], path: str, title: str, xlabel: str, ylabel: str,
              levels: list[tuple[str, dict]] = (), log_x: bool = False, size=(900, 420)) -> None:
   """Lines with markers and 95% whiskers, y in %; levels are horizontal dashed lines."""
-  import math
   from PIL import Image, ImageDraw
   pts = [p for _, ps in series for p in ps]
   if not pts:
@@ -261,6 +261,13 @@ def line_png(series: list[tuple[str, list[dict]]], path: str, title: str, xlabel
   _save(img, path)
 
 
+def _by_length(args) -> None:
+  entries = [(label, load_bins(path, args.split, args.radius)) for label, path in _labelled(args.results)]
+  by_length_png(entries, args.out, f'SR (%) by start-goal geodesic, {args.split}, '
+                                   f'success radius {args.radius:g} m (whiskers: 95% interval; '
+                                   f'n: episodes per bin)')
+
+
 def _by_step(args) -> None:
   series: dict[str, list[dict]] = {}
   for label, path in _labelled(args.series):
@@ -310,25 +317,10 @@ def main(argv=None) -> int:
     else:
       sp.add_argument('--name', default='NaVid-JAX', help='the series\' legend')
   args = p.parse_args(argv)
-  if args.figure != 'by-length':
-    try:
-      (_by_step if args.figure == 'by-step' else _tokens)(args)
-    except (OSError, ValueError, KeyError) as e:
-      print(f'plots: {e}', file=sys.stderr)
-      return 2
-    print(f'wrote {args.out}')
-    return 0
-  entries = []
+  draw = {'by-length': _by_length, 'by-step': _by_step, 'tokens': _tokens}[args.figure]
   try:
-    for item in args.results:
-      if '=' not in item:
-        raise ValueError(f'{item!r} must look like LABEL=path/to/results.json')
-      label, path = item.split('=', 1)
-      entries.append((label, load_bins(path, args.split, args.radius)))
-    by_length_png(entries, args.out, f'SR (%) by start-goal geodesic, {args.split}, '
-                                     f'success radius {args.radius:g} m (whiskers: 95% interval; '
-                                     f'n: episodes per bin)')
-  except (OSError, ValueError) as e:
+    draw(args)
+  except (OSError, ValueError, KeyError) as e:
     print(f'plots: {e}', file=sys.stderr)
     return 2
   print(f'wrote {args.out}')

@@ -33,8 +33,8 @@ with it), `dense` or `blocked`.
 from __future__ import annotations
 
 import contextlib
-import os
 import math
+import os
 from typing import Any, Callable, NamedTuple
 
 import flax.linen as nn
@@ -73,11 +73,11 @@ def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = No
   and key columns; each query block keeps at most `max_blocks` key blocks (all by default)."""
   if block < 1:
     raise ValueError(f'block must be >= 1, got {block}')
-  m = mask_BTS[None] if mask_BTS.ndim == 2 else mask_BTS
-  b, t, s = m.shape
+  dense = (mask_BTS[None] if mask_BTS.ndim == 2 else mask_BTS).astype(bool)
+  b, t, s = dense.shape
   nq, nk = math.ceil(t / block), math.ceil(s / block)
   kb = nk if max_blocks is None else max(1, min(int(max_blocks), nk))
-  m = jnp.pad(m.astype(bool), ((0, 0), (0, nq * block - t), (0, nk * block - s)))
+  m = jnp.pad(dense, ((0, 0), (0, nq * block - t), (0, nk * block - s)))
   m5 = m.reshape(b, nq, block, nk, block)
   need = m5.any(axis=(2, 4))                                         # [B,nq,nk]
   ok = jnp.all(need.sum(-1) <= kb)
@@ -85,8 +85,7 @@ def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = No
   kept = jnp.take_along_axis(need, idx, axis=-1)                     # [B,nq,K]
   sub = jax.vmap(jax.vmap(lambda mq, i: mq[:, i]))(m5, idx)          # [B,nq,block,K,block]
   sub = sub & kept[:, :, None, :, None]
-  return BlockMask(mask_BTS if mask_BTS.ndim == 3 else mask_BTS[None], idx,
-                   sub.reshape(b, nq, block, kb * block), ok)
+  return BlockMask(dense, idx, sub.reshape(b, nq, block, kb * block), ok)
 
 
 def _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm: BlockMask, scale):

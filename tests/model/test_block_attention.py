@@ -1,30 +1,29 @@
 """Block-sparse attention of packed sequences (`layers.block_mask`): the same attention as
 the dense mask, forward and gradients, on real packed masks; the dense fallback where a
 query block needs more key blocks than it keeps; the packed forward's switch."""
+import importlib.util
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from navid_jax import actions, layers, model, sequence
-from tests import helpers
+
+_spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
+helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(helpers)
 
 
 def _packed_mask(cfg, n_branches=3, frames=12):
   tok = helpers.tokenizer()
   tp = sequence.Template.build(tok, cfg)
   ins = tok.encode_instruction(helpers.TEXTS[0], cfg.max_instruction_len)[:12]
-  rows = []
-  for r in range(2):
-    br = [(int(t), tp.nav_prompt(ins[:6 + r]), actions.answer_ids(tok, actions.action_from_index((int(t) + r) % 10)))
-          for t in np.linspace(r, frames - 1, n_branches)]
-    rows.append(sequence.pack_trajectory(tp, br))
-  n = max(len(m.ids) for m in rows)
-  rows = [sequence.pack_trajectory(tp, [(int(t), tp.nav_prompt(ins[:6 + r]),
-                                         actions.answer_ids(tok, actions.action_from_index((int(t) + r) % 10)))
-                                        for t in np.linspace(r, frames - 1, n_branches)], n + 7)
-          for r in range(2)]   # + 7 pad tokens: T not a multiple of the block
-  meta = sequence.stack(rows)
+  rows = [[(int(t), tp.nav_prompt(ins[:6 + r]), actions.answer_ids(tok, actions.action_from_index((int(t) + r) % 10)))
+           for t in np.linspace(r, frames - 1, n_branches)] for r in range(2)]
+  n = max(len(sequence.pack_trajectory(tp, br).ids) for br in rows)
+  meta = sequence.stack([sequence.pack_trajectory(tp, br, n + 7) for br in rows])  # + 7: T not a multiple of the block
   return np.asarray(sequence.attention_mask(meta, meta, cfg.history_capacity))
 
 
