@@ -152,8 +152,18 @@ def make_job(preset: str, run_dir: str, **overrides) -> Job:
   for k, v in overrides.items():
     if k not in sections:
       raise ValueError(f'override section {k!r} unknown; expected one of {sorted(sections)}')
-    sections[k] = dataclasses.replace(sections[k], **v)
+    sections[k] = _replace(sections[k], v)
   return Job(run_dir, **sections)
+
+
+def _replace(obj, fields: dict):
+  """dataclasses.replace, with a dict for a dataclass-valued field replacing within it
+  (model=dict(llm=dict(max_len=4096)))"""
+  new = {}
+  for name, v in fields.items():
+    cur = getattr(obj, name, None)
+    new[name] = _replace(cur, v) if isinstance(v, dict) and dataclasses.is_dataclass(cur) else v
+  return dataclasses.replace(obj, **new)
 
 
 # ---- stage 1: tokenizer ----------------------------------------------------------------
@@ -405,6 +415,9 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
   w_train = pipeline.worlds('train', list(range(min(rc.train_episodes, 256))), job.sim, rc.seed, qa=True)
   tok = get_tokenizer(job, w_train)
   tp = sequence.Template.build(tok, cfg)
+  # The evaluation agent, built now: a config it refuses (e.g. a step cap past llm.max_len)
+  # fails here, not after the collection and the training.
+  agent_for(cfg, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
   # 2. oracle data.
   ds = data.Dataset(os.path.join(job.run_dir, 'data'), cfg.actions)
   ds.cleanup()
@@ -473,7 +486,12 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
           f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))
       jlog(rec)
     if step % tcfg.eval_every == 0 or step == tcfg.total_steps:
-      result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh, w_train=w_fit)
+      try:
+        result = evaluate(job, tok, state.params, w_eval, jax.random.key(step), mesh=mesh, w_train=w_fit)
+      except BaseException:  # killed or failed while evaluating: the trained steps are kept
+        train_state.save(ckpt, state, {'data_position': pos}, force=True)
+        ckpt.close()
+        raise
       log(f'eval step {step} on {rc.eval_split}: ' + ' '.join(f'{k} {v:.3f}' for k, v in result.items()))
       jlog(dict(step=step, eval=result))
       train_state.save(ckpt, state, {'data_position': pos}, metrics=result)

@@ -30,6 +30,14 @@ def _losses(run_dir):
     return {r['step']: r['loss'] for r in map(json.loads, f) if 'loss' in r}
 
 
+def _copy_run_inputs(src, dst):
+  """The runs' oracle data and tokenizer, so a new run directory trains without collecting."""
+  import shutil
+  os.makedirs(dst, exist_ok=True)
+  shutil.copytree(os.path.join(src, 'data'), os.path.join(dst, 'data'))
+  shutil.copy(os.path.join(src, 'tokenizer.json'), os.path.join(dst, 'tokenizer.json'))
+
+
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
   """Run A: stopped by its time limit after its first step, then resumed to 4 (same
@@ -204,10 +212,7 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
 def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
   a, *_ = runs
   job = _job(tmp_path)  # the runs' config: their compiled step, started from NaN parameters
-  os.makedirs(tmp_path, exist_ok=True)
-  import shutil
-  shutil.copytree(os.path.join(a, 'data'), os.path.join(tmp_path, 'data'))
-  shutil.copy(os.path.join(a, 'tokenizer.json'), os.path.join(tmp_path, 'tokenizer.json'))
+  _copy_run_inputs(a, tmp_path)
   real = train_state.init_train_state
   def nan_init(*args):
     st = real(*args)
@@ -216,6 +221,33 @@ def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
   with pytest.raises(FloatingPointError, match='step 0'):
     training.run(job, log=lambda s: None)
   assert train_state.all_steps(tmp_path) == []
+
+
+def test_failed_evaluation_keeps_the_trained_steps(tmp_path, runs, monkeypatch):
+  """An evaluation that raises (or is interrupted) at the last step leaves that step saved;
+  the same command then resumes there and evaluates."""
+  a, *_ = runs
+  _copy_run_inputs(a, tmp_path)
+  job = _job(tmp_path)  # the runs' config: eval at step 4, checkpoints every 2 steps
+
+  def boom(*args, **kw):
+    raise RuntimeError('evaluation died')
+  monkeypatch.setattr(training, 'evaluate', boom)
+  with pytest.raises(RuntimeError, match='evaluation died'):
+    training.run(job, log=lambda s: None)
+  assert train_state.all_steps(tmp_path) == [2, 4]
+  monkeypatch.undo()
+  logs = []
+  res = training.run(job, logs.append)
+  assert any('resumed from step 4' in s for s in logs) and 0 <= res['sr'] <= 1
+
+
+def test_an_agent_the_config_refuses_fails_before_collecting(tmp_path):
+  """The step cap needs more positions than llm.max_len: the run says so before it collects."""
+  job = training.make_job('tiny', str(tmp_path), **dict(OVR, model=dict(llm=dict(max_len=256))))
+  with pytest.raises(ValueError, match=r'max_steps=40 needs positions up to \d+, beyond llm.max_len=256'):
+    training.run(job, log=lambda s: None)
+  assert not os.path.exists(os.path.join(tmp_path, 'data'))
 
 
 def test_cotrain_start_holds_back_reasoning_packs(runs):
