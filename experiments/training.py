@@ -24,7 +24,7 @@ import numpy as np
 from experiments import pipeline, plots
 from navid_jax import actions, data, model, sequence, tblog, train_state, vision_warmup
 from navid_jax import agent as agent_lib
-from navid_jax.config import NaVidConfig, get_config
+from navid_jax.config import NaVidConfig, get_config, replace_nested
 from navid_jax.tokenizer import Tokenizer, train_bpe
 from sim import episodes as ep_lib
 from sim.config import SimConfig, get_sim_config
@@ -144,7 +144,8 @@ class Job:
 
 
 def make_job(preset: str, run_dir: str, **overrides) -> Job:
-  """Presets by name; overrides keyed 'model', 'sim', 'train', 'run' (dicts of fields)."""
+  """Presets by name; overrides keyed 'model', 'sim', 'train', 'run' (dicts of fields,
+  a dict for a section: model=dict(llm=dict(max_len=4096)))."""
   if preset not in RUN_PRESETS:
     raise ValueError(f'unknown preset {preset!r}; expected one of {sorted(RUN_PRESETS)}')
   sections = {'model': get_config(preset, **JOB_MODEL.get(preset, {})), 'sim': get_sim_config(SIM_PRESET[preset]),
@@ -152,18 +153,8 @@ def make_job(preset: str, run_dir: str, **overrides) -> Job:
   for k, v in overrides.items():
     if k not in sections:
       raise ValueError(f'override section {k!r} unknown; expected one of {sorted(sections)}')
-    sections[k] = _replace(sections[k], v)
+    sections[k] = replace_nested(sections[k], v)
   return Job(run_dir, **sections)
-
-
-def _replace(obj, fields: dict):
-  """dataclasses.replace, with a dict for a dataclass-valued field replacing within it
-  (model=dict(llm=dict(max_len=4096)))"""
-  new = {}
-  for name, v in fields.items():
-    cur = getattr(obj, name, None)
-    new[name] = _replace(cur, v) if isinstance(v, dict) and dataclasses.is_dataclass(cur) else v
-  return dataclasses.replace(obj, **new)
 
 
 # ---- stage 1: tokenizer ----------------------------------------------------------------

@@ -226,10 +226,17 @@ def override(cfg: Any, assignments: list[str]) -> Any:
     if isinstance(node.get(last), dict):
       raise ValueError(f'override {item!r}: {last!r} is a section; set one of its fields')
     node[last] = (raw, item)
-  return _apply(cfg, tree)
+  return _apply(cfg, tree, lambda cur, name, ch: _parse(cur, name, *ch))
 
 
-def _apply(obj: Any, changes: dict) -> Any:
+def replace_nested(obj: Any, changes: dict) -> Any:
+  """dataclasses.replace through sections: a dict for a dataclass-valued field replaces
+  within it (replace_nested(cfg, {'llm': {'max_len': 4096}})); each dataclass is replaced
+  once, with all its changes, so its checks see the final values."""
+  return _apply(obj, changes, lambda cur, name, v: v)
+
+
+def _apply(obj: Any, changes: dict, leaf) -> Any:
   names = {f.name: f for f in dataclasses.fields(obj)}
   new = {}
   for name, ch in changes.items():
@@ -241,9 +248,9 @@ def _apply(obj: Any, changes: dict) -> Any:
     if isinstance(ch, dict):
       if not dataclasses.is_dataclass(cur):
         raise ValueError(f'override {name}.*: field {name!r} of {type(obj).__name__} is not a section')
-      new[name] = _apply(cur, ch)
+      new[name] = _apply(cur, ch, leaf)
     else:
-      new[name] = _parse(cur, name, *ch)
+      new[name] = leaf(cur, name, ch)
   return dataclasses.replace(obj, **new)
 
 

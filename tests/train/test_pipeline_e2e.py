@@ -314,6 +314,14 @@ def test_overrides_of_one_section_are_checked_together():
     train_entry.parse(['--set', 'train=1'])
   with pytest.raises(ValueError, match="field 'lr' of TrainConfig is not a section"):
     train_entry.parse(['--set', 'train.lr.x=1'])
+  # make_job's dicts: a dict for a section replaces within it, checked the same way
+  job = training.make_job('tiny', 'x', model=dict(prev_action=True, llm=dict(max_len=4096, depth=1)))
+  assert (job.model.prev_action, job.model.llm.max_len, job.model.llm.depth) == (True, 4096, 1)
+  assert job.model.llm.width == training.make_job('tiny', 'x').model.llm.width
+  with pytest.raises(ValueError, match="LLMConfig has no field 'maxlen'"):
+    training.make_job('tiny', 'x', model=dict(llm=dict(maxlen=4096)))
+  with pytest.raises(ValueError, match="field 'lr' of TrainConfig is not a section"):
+    training.make_job('tiny', 'x', train=dict(lr=dict(x=1)))
 
 
 def test_decision_weight_scales_the_choice_tokens_only(runs):
