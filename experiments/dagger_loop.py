@@ -23,7 +23,6 @@ import jax
 import numpy as np
 
 from experiments import pipeline, training
-from navid_jax import agent as agent_lib
 from navid_jax import data, tblog, train_state
 
 
@@ -72,7 +71,7 @@ def collect_round(job: training.Job, dc: DaggerConfig, r: int, ds: data.Dataset,
                             f'--run-dir {job.run_dir})')
   state, _ = restored
   tok = train_state.load_tokenizer(job.run_dir)
-  ag = training.agent_for(job.model, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  ag = training.job_agent(job, tok)
   beta = beta_of(dc, r)
   first = job.run.train_episodes + (r - 1) * dc.episodes_per_round
   added = 0

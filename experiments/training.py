@@ -334,6 +334,11 @@ def agent_for(cfg: NaVidConfig, tok, agent_cfg) -> agent_lib.Agent:
   return _AGENTS[key]
 
 
+def job_agent(job: Job, tok) -> agent_lib.Agent:
+  """The agent a job evaluates and collects DAgger data with: its model, its sim's step cap."""
+  return agent_for(job.model, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+
+
 def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mesh=None,
              w_train: pipeline.Worlds | None = None) -> dict:
   """SR/SPL/NE/OS/TL/nDTW at the sim's success radius of the agent driving the worlds
@@ -342,7 +347,7 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mes
   (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving,
   beta 1: the same compiled rollout), and given `w_train` (training episodes)
   `agree_train` / `agree_train_prior` / `agree_train_prev_prior` the same way on those."""
-  ag = agent_for(job.model, tok, agent_cfg or agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  ag = agent_for(job.model, tok, agent_cfg) if agent_cfg is not None else job_agent(job, tok)
   roll = pipeline.rollout_agent(ag, params, w, job.sim, key, beta=0.0, mesh=mesh, keep_frames=False)
   m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
   res = dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
@@ -408,7 +413,7 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
   tp = sequence.Template.build(tok, cfg)
   # The evaluation agent, built now: a config it refuses (e.g. a step cap past llm.max_len)
   # fails here, not after the collection and the training.
-  agent_for(cfg, tok, agent_lib.AgentConfig(max_steps=job.sim.max_steps))
+  job_agent(job, tok)
   # 2. oracle data.
   ds = data.Dataset(os.path.join(job.run_dir, 'data'), cfg.actions)
   ds.cleanup()

@@ -241,7 +241,7 @@ def _apply(obj: Any, changes: dict, leaf) -> Any:
   new = {}
   for name, ch in changes.items():
     if name not in names:
-      item = ch[1] if isinstance(ch, tuple) else f'{name}.*'
+      item = ch[1] if isinstance(ch, tuple) else f'{name}.*' if isinstance(ch, dict) else name
       raise ValueError(f'override {item!r}: {type(obj).__name__} has no field {name!r}; '
                        f'expected one of {sorted(names)}')
     cur = getattr(obj, name)

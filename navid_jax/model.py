@@ -137,19 +137,6 @@ def sequence_embeds(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, 
   return jax.vmap(sequence.assemble)(meta, text, hist_BFND, cur_BFND)
 
 
-def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
-                     cur_BFND: jax.Array, return_logits: bool = True):
-  """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
-  emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
-  mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  kb = packed_key_blocks(cfg, ATTN_BLOCK)
-  if layers.packed_blocked() and kb < math.ceil(mask.shape[-1] / ATTN_BLOCK):  # else nothing to skip
-    mask = layers.block_mask(mask, ATTN_BLOCK, kb)
-  logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
-                                  dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
-  return logits, hidden
-
-
 ATTN_BLOCK = 32  # query/key block of the packed forward's block-sparse attention
 
 
@@ -162,6 +149,19 @@ def packed_key_blocks(cfg: NaVidConfig, block: int) -> int:
   window = 8 + (cfg.history_capacity + 1) * cfg.tokens_per_history_frame
   branch = cfg.tokens_per_current_frame + 16 + 2 * cfg.max_instruction_len + cfg.max_answer_len + 192
   return 2 * math.ceil(window / block) + math.ceil(branch / block) + 3
+
+
+def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
+                     cur_BFND: jax.Array, return_logits: bool = True):
+  """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
+  emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
+  mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+  kb = packed_key_blocks(cfg, ATTN_BLOCK)
+  if layers.packed_blocked() and kb < math.ceil(mask.shape[-1] / ATTN_BLOCK):  # else nothing to skip
+    mask = layers.block_mask(mask, ATTN_BLOCK, kb)
+  logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
+                                  dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
+  return logits, hidden
 
 
 class Batch(NamedTuple):
