@@ -14,6 +14,7 @@ Axis legend: B worlds, T primitive steps (sim max_steps), H = W image size, Wp w
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, NamedTuple, Sequence
 
@@ -40,15 +41,23 @@ class Worlds(NamedTuple):
 _BLOCK = 64  # episodes per world-building call: one compiled shape for every count
 
 
-@functools.lru_cache(maxsize=None)
 def _make_batch_fn(scfg: SimConfig, seed: int):
-  return jax.jit(jax.vmap(lambda s, i: ep_lib.make_episode(s, i, scfg, seed)))
+  """The jitted episode builder (split ids, raw indices, longest geodesic). The step cap
+  enters an episode only through that bound, passed traced, so configs that differ only in
+  max_steps (the test modules, a preset's training and evaluation caps) share one compile."""
+  return _batch_fn(dataclasses.replace(scfg, max_steps=SimConfig.max_steps), seed)
+
+
+@functools.lru_cache(maxsize=None)
+def _batch_fn(scfg: SimConfig, seed: int):
+  return jax.jit(jax.vmap(lambda s, i, g: ep_lib.make_episode(s, i, scfg, seed, g), in_axes=(0, 0, None)))
 
 
 def _make_blocks(split: str, idx: np.ndarray, scfg: SimConfig, seed: int):
   """make_episode over raw indices `idx`, in calls of exactly _BLOCK episodes (the last
   one padded with its own last index and cut back), so any count shares one compile."""
-  fn, n = _make_batch_fn(scfg, seed), len(idx)
+  build, n = _make_batch_fn(scfg, seed), len(idx)
+  fn = lambda s, i: build(s, i, jnp.float32(ep_lib.max_geodesic(scfg)))
   sid = jnp.full((_BLOCK,), ep_lib.split_id(split), jnp.int32)
   parts = []
   for s in range(0, n, _BLOCK):

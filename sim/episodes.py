@@ -176,15 +176,21 @@ def reference_waypoints(scene: Scene, path_K2, n_path, d_PO, goal, goal_object, 
   return wp, n_ev + 1, kind, ref
 
 
+def max_geodesic(cfg: SimConfig) -> float:
+  """The longest start-goal geodesic an episode may have: room for turns within the step cap."""
+  return 0.4 * cfg.max_steps * cfg.forward_m
+
+
 def sample_episode(key: jax.Array, scene: Scene, cfg: SimConfig, split: int = 0,
-                   scene_id=0, max_attempts: int = 8) -> Episode:
+                   scene_id=0, max_attempts: int = 8, max_geo=None) -> Episode:
   """One episode in one scene, on device; vmap over (key, scene) for a batch.
 
   Goal object: uniform over enabled objects whose category is unique in the scene (any
   enabled object if none is); goal: a free cell in the object's room within GOAL_NEAR
   of it. Start: a free cell in another room (the same room only in a one-room scene),
   uniform yaw. Valid when the start is reachable with MIN_GEODESIC <= geodesic <=
-  0.4 * max_steps * forward_m (room for turns within the step cap).
+  0.4 * max_steps * forward_m (room for turns within the step cap; `max_geo`, when given,
+  is that bound as a traced value, so callers share one compile across step caps).
   """
   n = cfg.grid_cells
   O = cfg.max_objects
@@ -198,7 +204,7 @@ def sample_episode(key: jax.Array, scene: Scene, cfg: SimConfig, split: int = 0,
   unique = scene.obj_enabled & (n_same == 1)
   goal_ok = jnp.where(unique.any(), unique, scene.obj_enabled)
   K = 4 * n
-  max_geo = 0.4 * cfg.max_steps * cfg.forward_m
+  max_geo = max_geodesic(cfg) if max_geo is None else max_geo
 
   def attempt(k):
     k_obj, k_goal, k_room, k_start, k_yaw, k_seed = jax.random.split(k, 6)
@@ -240,7 +246,7 @@ def sample_episode(key: jax.Array, scene: Scene, cfg: SimConfig, split: int = 0,
   return ep
 
 
-def make_episode(split, index, cfg: SimConfig, seed: int = 0):
+def make_episode(split, index, cfg: SimConfig, seed: int = 0, max_geo=None):
   """(scene, episode) for episode `index` of a split: the one deterministic entry point.
 
   Same (split, index, seed) -> same scene, episode and (through episode.seed) the same
@@ -249,4 +255,4 @@ def make_episode(split, index, cfg: SimConfig, seed: int = 0):
   sid = split_id(split)
   scene_key, ep_key, scene_id = split_keys(sid, index, cfg, seed)
   scene = sample_scene(scene_key, cfg)
-  return scene, sample_episode(ep_key, scene, cfg, split=sid, scene_id=scene_id)
+  return scene, sample_episode(ep_key, scene, cfg, split=sid, scene_id=scene_id, max_geo=max_geo)

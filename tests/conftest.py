@@ -5,6 +5,13 @@ import pathlib
 import jax
 import pytest
 
+# LLVM at -O2 in place of XLA's default -O3 for the CPU backend: the suite is mostly
+# compiles of small programs it then runs briefly, and -O2 compiles them about 15% faster
+# (a rollout: 33.6 s against 39.0 s) with the same run time. Set before jax makes its CPU
+# client; a level the caller sets in XLA_FLAGS wins.
+if '--xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
+  os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' --xla_backend_optimization_level=2').strip()
+
 _CACHE = pathlib.Path(os.environ.get('NAVID_JAX_CACHE', pathlib.Path(__file__).resolve().parent.parent / '.jax_cache'))
 jax.config.update('jax_compilation_cache_dir', str(_CACHE))
 jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)

@@ -120,9 +120,11 @@ def check_collect(params) -> dict:
   from experiments import pipeline
   from navid_jax import agent as agent_lib
   from sim.config import get_sim_config
-  scfg = get_sim_config('tiny', max_steps=40)  # the e2e tests' cap: valid episodes
+  # Episodes sampled for the e2e tests' cap of 40 steps (valid ones); rolled out for the
+  # first 16 (then a forced stop): the comparison needs steps, not finished episodes.
+  w = pipeline.worlds('train', list(range(6)), get_sim_config('tiny', max_steps=40), 0)
+  scfg = get_sim_config('tiny', max_steps=16)
   ag = agent_lib.Agent(MCFG, helpers.tokenizer(), agent_lib.AgentConfig(max_steps=scfg.max_steps))
-  w = pipeline.worlds('train', list(range(6)), scfg, 0)
   key = jax.random.key(3)
   plain = pipeline.rollout_agent(ag, params, w, scfg, key, beta=0.5)
   mesh = sharding.make_mesh('data=8')

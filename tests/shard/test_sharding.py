@@ -24,7 +24,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 def checks(tmp_path_factory):
   tmp = tmp_path_factory.mktemp('shard')
   out = tmp / 'checks.json'
-  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS='--xla_force_host_platform_device_count=8')
+  flags = os.environ.get('XLA_FLAGS', '') + ' --xla_force_host_platform_device_count=8'  # conftest's too
+  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=flags.strip())
   proc = subprocess.run([sys.executable, str(HERE / 'multi_device_checks.py'), str(out), str(tmp)],
                         env=env, capture_output=True, text=True, timeout=1200)
   if proc.returncode:

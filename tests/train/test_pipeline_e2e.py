@@ -136,7 +136,13 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
     n = min(len(t['frames']), 16)
     assert batch.prev[r, 0] == -1 and (batch.prev[r, n:] == -1).all()
     np.testing.assert_array_equal(batch.prev[r, 1:n], t['primitives'][:n - 1])
-  params = model.init_params(jax.random.key(0), job.model)
+  # the runs' trained parameters plus a drawn prev-action table (an init of its own would
+  # compile the whole model's initialisers again)
+  st, _ = train_state.restore_latest(a, train_state.abstract_train_state(_job(a).model, _job(a).train))
+  table = np.random.default_rng(0).normal(0, 0.02, (model.PREV_ROWS, job.model.llm.width)).astype(np.float32)
+  params = dict(st.params, prev_action={'embedding': table})
+  want = jax.eval_shape(lambda k: model.init_params(k, job.model), jax.random.key(0))   # traced, not compiled
+  assert jax.tree.map(np.shape, params) == jax.tree.map(lambda x: x.shape, want)
   loss = jax.jit(lambda p, b: model.loss_fn(p, job.model, b)[0])
   with_prev = float(loss(params, jax.tree.map(jnp.asarray, batch)))
   without = float(loss(params, jax.tree.map(jnp.asarray, batch._replace(prev=np.full_like(batch.prev, -1)))))
