@@ -38,7 +38,7 @@ class Worlds(NamedTuple):
   qa: list[list[tuple[str, str]]]  # scene-QA pairs per world (co-training)
 
 
-_BLOCK = 64  # episodes per world-building call: one compiled shape for every count
+_BLOCK, _SMALL = 64, 8  # episodes per world-building call: two compiled shapes for every count
 
 
 def _make_batch_fn(scfg: SimConfig, seed: int):
@@ -54,32 +54,41 @@ def _batch_fn(scfg: SimConfig, seed: int):
 
 
 def _make_blocks(split: str, idx: np.ndarray, scfg: SimConfig, seed: int):
-  """make_episode over raw indices `idx`, in calls of exactly _BLOCK episodes (the last
-  one padded with its own last index and cut back), so any count shares one compile."""
+  """make_episode over raw indices `idx`: calls of exactly _BLOCK episodes while that many
+  are left, the rest in calls of _SMALL (the last one padded with its own last index and
+  cut back). Any count shares two compiled shapes, and a few worlds (a test's, a DAgger
+  chunk's tail) do not pay for sampling 64."""
   build, n = _make_batch_fn(scfg, seed), len(idx)
-  fn = lambda s, i: build(s, i, jnp.float32(ep_lib.max_geodesic(scfg)))
-  sid = jnp.full((_BLOCK,), ep_lib.split_id(split), jnp.int32)
-  parts = []
-  for s in range(0, n, _BLOCK):
-    blk = np.asarray(idx[s:s + _BLOCK], np.int32)
+  bound = jnp.float32(ep_lib.max_geodesic(scfg))
+  parts, s = [], 0
+  while s < n:
+    size = _BLOCK if n - s >= _BLOCK else _SMALL
+    blk = np.asarray(idx[s:s + size], np.int32)
     k = len(blk)
-    blk = np.concatenate([blk, np.full(_BLOCK - k, blk[-1], np.int32)])
-    parts.append(jax.tree.map(lambda x, k=k: x[:k], fn(sid, jnp.asarray(blk))))
+    blk = np.concatenate([blk, np.full(size - k, blk[-1], np.int32)])
+    sid = jnp.full((size,), ep_lib.split_id(split), jnp.int32)
+    parts.append(jax.tree.map(lambda x, k=k: x[:k], build(sid, jnp.asarray(blk), bound)))
+    s += k
   return parts[0] if len(parts) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
-@functools.lru_cache(maxsize=None)
+_VALID: dict = {}  # (split, scfg, seed) -> (valid raw indices found so far, raw indices scanned)
+
+
 def _valid_raw(split: str, n: int, scfg: SimConfig, seed: int) -> tuple[int, ...]:
   """The first n raw episode indices of `split` whose sampled episode is valid (the
-  sampler marks an episode invalid when its scene offers no acceptable start/goal)."""
-  out: list[int] = []
-  start = 0
+  sampler marks an episode invalid when its scene offers no acceptable start/goal). The
+  scan goes on where the last call for this split and config stopped."""
+  found, scanned = _VALID.get((split, scfg, seed), ((), 0))
+  out = list(found)
   while len(out) < n:
-    _, eps = _make_blocks(split, np.arange(start, start + _BLOCK), scfg, seed)
-    out += [start + i for i in np.nonzero(np.asarray(eps.valid))[0]]
-    start += _BLOCK
-    if start > _BLOCK * max(n, 16):
-      raise RuntimeError(f'split {split!r}: fewer than {n} valid episodes in the first {start} indices')
+    size = _SMALL if n - len(out) <= _SMALL // 2 else _BLOCK
+    _, eps = _make_blocks(split, np.arange(scanned, scanned + size), scfg, seed)
+    out += [scanned + i for i in np.nonzero(np.asarray(eps.valid))[0]]
+    scanned += size
+    _VALID[(split, scfg, seed)] = (tuple(out), scanned)
+    if len(out) < n and scanned > _BLOCK * max(n, 16):
+      raise RuntimeError(f'split {split!r}: fewer than {n} valid episodes in the first {scanned} indices')
   return tuple(out[:n])
 
 

@@ -84,9 +84,10 @@ def test_trajectory_summaries(monkeypatch):
 
 
 def test_worlds_any_count_one_compile():
-  """pipeline.worlds builds episodes in fixed blocks of 64 (one compiled shape for every
-  count): a world is the same whether built alone, in a pair or past a block boundary. The
-  step cap is a traced bound on the episode length: another cap, the same compile."""
+  """pipeline.worlds builds episodes in blocks of 64, the rest in blocks of 8 (two compiled
+  shapes for every count): a world is the same whether built alone, in a pair or past a
+  block boundary. The step cap is a traced bound on the episode length: another cap, the
+  same compiles."""
   scfg = get_sim_config('tiny', max_steps=60)
   many = pipeline.worlds('val_seen', list(range(66)), scfg)
   few = pipeline.worlds('val_seen', [65, 0], scfg)
@@ -94,9 +95,9 @@ def test_worlds_any_count_one_compile():
   for a, b in zip(jax.tree.leaves((few.scenes, few.episodes)), jax.tree.leaves((many.scenes, many.episodes))):
     assert a.shape[0] == 2 and b.shape[0] == 66
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[[65, 0]])
-  assert pipeline._make_batch_fn(scfg, 0)._cache_size() == 1
+  assert pipeline._make_batch_fn(scfg, 0)._cache_size() == 2
   short = pipeline.worlds('val_seen', list(range(4)), get_sim_config('tiny', max_steps=40))
-  assert pipeline._make_batch_fn(scfg, 0)._cache_size() == 1
+  assert pipeline._make_batch_fn(scfg, 0)._cache_size() == 2
   # the bound is applied: a 40-step cap's episodes are shorter than 0.4 * 40 * 0.25 m
   geo = np.asarray(short.episodes.geodesic)
   assert (geo <= 4.0).all() and (np.asarray(many.episodes.geodesic) > 4.0).any()
