@@ -193,7 +193,6 @@ def sample_episode(key: jax.Array, scene: Scene, cfg: SimConfig, split: int = 0,
   is that bound as a traced value, so callers share one compile across step caps).
   """
   n = cfg.grid_cells
-  O = cfg.max_objects
   occ = geodesic.occupancy_grid(scene, cfg)
   free = ~occ.reshape(-1)
   xy_P = geodesic.cell_centres(cfg).reshape(n * n, 2)

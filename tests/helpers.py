@@ -3,6 +3,7 @@ the tiny config, random parameters."""
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import numpy as np
@@ -16,6 +17,13 @@ TEXTS = [
     'go forward through the door, then turn right at the blue table and stop',
     'exit the bedroom, walk down the hallway and wait by the green plant',
 ] * 20
+
+
+def cpu_devices_env(n: int) -> dict:
+  """The environment for a subprocess on n CPU devices (the count is fixed when jax
+  starts), keeping the XLA flags this process has (conftest's compile level)."""
+  flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+  return dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=flags)
 
 
 @functools.lru_cache(maxsize=None)

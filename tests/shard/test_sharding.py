@@ -2,8 +2,8 @@
 meshes, DAgger collection over 8 devices equals one device, navid_7b shardings and the
 memory plan. The 8-device checks run once, in a subprocess (`multi_device_checks.py`),
 since the device count is fixed when jax starts; the rest runs here."""
+import importlib.util
 import json
-import os
 import pathlib
 import subprocess
 import sys
@@ -18,16 +18,17 @@ from navid_jax import train_state as ts
 from navid_jax.config import get_config
 
 HERE = pathlib.Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location('helpers', HERE.parent / 'helpers.py')
+helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(helpers)
 
 
 @pytest.fixture(scope='module')
 def checks(tmp_path_factory):
   tmp = tmp_path_factory.mktemp('shard')
   out = tmp / 'checks.json'
-  flags = os.environ.get('XLA_FLAGS', '') + ' --xla_force_host_platform_device_count=8'  # conftest's too
-  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=flags.strip())
   proc = subprocess.run([sys.executable, str(HERE / 'multi_device_checks.py'), str(out), str(tmp)],
-                        env=env, capture_output=True, text=True, timeout=1200)
+                        env=helpers.cpu_devices_env(8), capture_output=True, text=True, timeout=1200)
   if proc.returncode:
     pytest.fail(f'multi_device_checks.py failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}')
   res = json.loads(out.read_text())

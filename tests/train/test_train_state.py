@@ -1,7 +1,6 @@
 """Optimiser schedule and freezing, the train step, and kill-safe resumable checkpoints."""
 import dataclasses
 import importlib.util
-import os
 import pathlib
 import signal
 import subprocess
@@ -197,9 +196,7 @@ def test_best_checkpoint_kept_beside_latest(tmp_path):
   best, extra = ts.restore_best(tmp_path, state)
   assert extra == {'s': 2} and float(best.params['w'][0]) == 2.0
   # Restored on 2 devices, sharded, from a checkpoint written on one.
-  env = dict(os.environ, XLA_FLAGS=(os.environ.get('XLA_FLAGS', '') + ' --xla_force_host_platform_device_count=2').strip(),
-             JAX_PLATFORMS='cpu')
-  out = subprocess.run([sys.executable, '-c', _SHARDED, str(tmp_path)], env=env, capture_output=True,
+  out = subprocess.run([sys.executable, '-c', _SHARDED, str(tmp_path)], env=helpers.cpu_devices_env(2), capture_output=True,
                        text=True, timeout=120)
   assert out.returncode == 0, out.stderr[-2000:]
   assert out.stdout.split()[-1] == 'ok'
