@@ -28,8 +28,10 @@ Model FLOPs per step (what is counted), x6 = forward + backward of weight matmul
   LLM        6 * (LLM params - input embedding table; lm_head included, it runs on all T)
              * B * T (padded T, as computed)
   LLM attn   12 * L * B * T^2 * D: QK^T and PV (2 T^2 D each, forward) x3, over the dense
-             [T, T] mask as computed; `mfu_useful_pct` counts only the allowed pairs
-             (mask density of row 0) instead
+             [T, T] mask; `mfu_useful_pct` counts only the allowed pairs (mask density
+             of row 0) instead, `mfu_computed_pct` the pairs the kernels compute (all of
+             them on the dense path; the kept key blocks of every query block on the
+             block-sparse one, `attention`, `attn_block`, `attn_key_blocks` in the row)
   vision     per frame: 6 * (ViT params - position/class embeddings) * (patches + 1)
              + 12 * Lv * (patches + 1)^2 * Dv; Q-Former 6 * (params - embeddings)
              * (queries + max_instruction_len); projector 6 * params * pooled tokens
@@ -44,9 +46,12 @@ with the history (traj_len * Nh, ViT per frame) against the branch (prompt, Nc) 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
+import math
+import os
 import traceback
 from typing import Any
 
@@ -54,7 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, model, profiling, sequence, train_state
+from navid_jax import actions, layers, model, profiling, sequence, train_state
 from navid_jax.bench_model import time_fn
 from navid_jax.config import PRESETS, SPECIAL_TOKENS, NaVidConfig, override
 
@@ -194,7 +199,7 @@ def flop_counts(params: model.Params) -> dict[str, int]:
 
 
 def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames: int,
-               mask_density: float = 1.0) -> dict[str, float]:
+               mask_density: float = 1.0, computed_density: float = 1.0) -> dict[str, float]:
   """Model FLOPs of one training step (forward + backward) by part; see the module doc."""
   c, v = cfg.llm, cfg.vision
   if v.stem != 'patch':
@@ -209,7 +214,8 @@ def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames:
     per_frame += 6.0 * counts['context'] * v.num_patches
   vision = per_frame * b * frames
   return dict(llm=llm, attn=attn, vision=vision, total=llm + attn + vision,
-              useful=llm + attn * mask_density + vision)
+              useful=llm + attn * mask_density + vision,
+              computed=llm + attn * computed_density + vision)
 
 
 def matmul_rate(n: int, dtype: Any, iters: int = 10, warmup: int = 2) -> dict[str, float]:
@@ -221,6 +227,23 @@ def matmul_rate(n: int, dtype: Any, iters: int = 10, warmup: int = 2) -> dict[st
   tm = time_fn(lambda: f(a, bm), iters, warmup, jax.block_until_ready)
   return dict(n=n, dtype=str(jnp.dtype(dtype)), ms_min=tm['ms_min'], ms_median=tm['ms_median'],
               flops_per_s=2.0 * n ** 3 / (tm['ms_min'] * 1e-3))
+
+
+def attention_plan(cfg: NaVidConfig, meta: sequence.TokenMeta, frames: int) -> Row:
+  """How the forward computes this batch's attention (`model.packed_attention_plan`):
+  dense or blocked, the block and K, whether the blocks hold every allowed pair (else the
+  dense fallback runs), and `computed_density`, the fraction of the dense [T, T] pairs
+  the kernels compute."""
+  t = int(np.asarray(meta.ids).shape[-1])
+  plan = model.packed_attention_plan(cfg, t, frames)
+  if plan is None:
+    return dict(attention='dense', computed_density=1.0)
+  block, kb = plan
+  mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+  ok = bool(layers.block_mask(mask, block, kb).ok)
+  dens = math.ceil(t / block) * block * kb * block / t ** 2 if ok else 1.0
+  return dict(attention='blocked' if ok else 'blocked (dense fallback)', attn_block=block,
+              attn_key_blocks=kb, computed_density=dens)
 
 
 def mask_density(meta: sequence.TokenMeta, capacity: int) -> float:
@@ -252,6 +275,7 @@ def _row(base: Row, stats: Row, tm: dict, fl: dict, peak: float, metrics: dict) 
               tflop_per_step=fl['total'] / 1e12, gflop_per_sample=fl['total'] / stats['samples_per_step'] / 1e9,
               attn_flop_share=fl['attn'] / fl['total'],
               mfu_pct=100 * fl['total'] / s / peak, mfu_useful_pct=100 * fl['useful'] / s / peak,
+              mfu_computed_pct=100 * fl['computed'] / s / peak,
               loss=float(metrics['loss']), flops=fl)
 
 
@@ -262,7 +286,8 @@ def _error_row(base: Row, e: BaseException) -> Row:
 def _emit(row: Row) -> Row:
   """Print one row as soon as it is measured (flushed: a bench killed by a time limit keeps
   what it measured in its log); returns it."""
-  keys = ('preset', 'mode', 'bucket', 'batch', 'seq_len', 'step_ms', 'samples_per_s', 'mfu_pct', 'error')
+  keys = ('preset', 'mode', 'bucket', 'batch', 'seq_len', 'step_ms', 'samples_per_s', 'attention', 'attn_block',
+          'mfu_pct', 'mfu_useful_pct', 'error')
   print('row: ' + '  '.join(f'{k}={_cell(row[k])[:160]}' for k in keys if k in row), flush=True)
   return row
 
@@ -283,9 +308,11 @@ def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
     try:
       batch, stats = per_sample_batch(tp, cfg, samples, jax.random.fold_in(key, 2 + k), args.pad_multiple)
       dens = mask_density(batch.meta, cfg.history_capacity)
+      plan = attention_plan(cfg, batch.meta, stats['frames'])
       tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
-      fl = step_flops(cfg, counts, sb, stats['seq_len'], stats['frames'], dens)
-      rows.append(_emit(_row(base, dict(stats, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak, met)))
+      fl = step_flops(cfg, counts, sb, stats['seq_len'], stats['frames'], dens, plan['computed_density'])
+      rows.append(_emit(_row(base, dict(stats, **plan, mask_density=dens, queries_in_bucket=len(g)), tm, fl, peak,
+                             met)))
       parts.append((len(g), tm['ms_median'] * 1e-3, fl, rows[-1]))
       del batch
     except Exception as e:  # noqa: BLE001  (record and go on: one OOM must not end the run)
@@ -297,9 +324,10 @@ def _per_sample_pass(tp, cfg, args, common, trajs, groups, sb, key, step, state,
   return rows, state, parts, False
 
 
-def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: float) -> list[Row]:
-  """Packed and per-sample rows of one config; each failing config (OOM, ...) becomes a
-  row with `error` and the others go on."""
+def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: float,
+                 per_sample: bool | None = None, variant: str = '') -> list[Row]:
+  """Packed and per-sample rows of one config (`per_sample` None: as --no-per-sample says);
+  each failing config (OOM, ...) becomes a row with `error` and the others go on."""
   dev = jax.devices()[0]
   tok = synthetic_tokenizer(cfg.llm.vocab_size, args.seed)
   tp = sequence.Template.build(tok, cfg)
@@ -307,7 +335,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
   trajs = synthetic_trajectories(tok, cfg, max(args.batch, args.sample_batch), args.traj_len,
                                  args.queries, instr_len, args.seed)
   key = jax.random.key(args.seed)
-  common = dict(preset=name, device=dev.device_kind, dtype=cfg.dtype, remat=cfg.remat)
+  common = dict(preset=name, device=dev.device_kind, dtype=cfg.dtype, remat=cfg.remat, variant=variant)
   tcfg = train_state.get_train_config(name if name in train_state.TRAIN_PRESETS else 'tiny')
   fresh = lambda: train_state.init_train_state(key, cfg, tcfg)
   try:
@@ -322,9 +350,10 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
   try:
     batch, stats = packed_batch(tp, cfg, trajs[:args.batch], jax.random.fold_in(key, 1), args.pad_multiple)
     dens = mask_density(batch.meta, cfg.history_capacity)
+    plan = attention_plan(cfg, batch.meta, stats['frames'])
     tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
-    fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens)
-    row = _row(base, dict(stats, mask_density=dens), tm, fl, peak, met)
+    fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens, plan['computed_density'])
+    row = _row(base, dict(stats, **plan, mask_density=dens), tm, fl, peak, met)
     if getattr(args, 'profile', False):
       box = {'state': state}
 
@@ -341,7 +370,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
       state = fresh()  # a failed step may have consumed the donated state
     except Exception as e2:  # noqa: BLE001
       return rows + [_error_row(dict(common, mode='init'), e2)]
-  if not getattr(args, 'per_sample', True):
+  if not (getattr(args, 'per_sample', True) if per_sample is None else per_sample):
     del state
     return rows
   nq = len(trajs[0]['steps'])
@@ -362,6 +391,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     t_all = sum(n * s / sb for n, s, _, _ in parts)
     fl_all = sum(n * f['total'] / sb for n, _, f, _ in parts)
     us_all = sum(n * f['useful'] / sb for n, _, f, _ in parts)
+    co_all = sum(n * f['computed'] / sb for n, _, f, _ in parts)
     tok_all = sum(n * r['seq_len'] for n, _, _, r in parts)
     real_all = sum(n * r['real_tokens'] / sb for n, _, _, r in parts)
     rows.append(_emit(dict(common, mode='per_sample', batch=sb, bucket='all (pass)', samples_per_step=sb,
@@ -369,27 +399,69 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
                      tokens_per_s=tok_all / t_all, real_tokens_per_s=real_all / t_all,
                      tflop_per_step=fl_all * sb / nq / 1e12, gflop_per_sample=fl_all / nq / 1e9,
                      mfu_pct=100 * fl_all / t_all / peak,
-                     mfu_useful_pct=100 * us_all / t_all / peak)))
+                     mfu_useful_pct=100 * us_all / t_all / peak,
+                     mfu_computed_pct=100 * co_all / t_all / peak)))
   del state
   return rows
 
 
 def summarize(rows: list[Row]) -> dict[str, Any]:
-  """Per preset: packed / per-sample samples/s and packed MFU, with the issue's goals."""
+  """Per preset (and --attention variant): packed / per-sample samples/s and packed MFU,
+  with the issue's goals; every variant is set against its preset's one per-sample pass."""
   out = {}
-  for name in dict.fromkeys(r['preset'] for r in rows):
-    pk = next((r for r in rows if r['preset'] == name and r['mode'] == 'packed' and 'error' not in r), None)
+  for name, var in dict.fromkeys((r['preset'], r.get('variant', '')) for r in rows):
+    pk = next((r for r in rows if r['preset'] == name and r.get('variant', '') == var and r['mode'] == 'packed'
+               and 'error' not in r), None)
     ps = next((r for r in rows if r['preset'] == name and r.get('bucket') == 'all (pass)'), None)
     s = dict(packed_samples_per_s=pk and pk['samples_per_s'], per_sample_samples_per_s=ps and ps['samples_per_s'],
-             packed_mfu_pct=pk and pk['mfu_pct'], per_sample_mfu_pct=ps and ps['mfu_pct'])
+             packed_mfu_pct=pk and pk['mfu_pct'], per_sample_mfu_pct=ps and ps['mfu_pct'],
+             packed_mfu_useful_pct=pk and pk['mfu_useful_pct'], packed_mfu_computed_pct=pk and pk['mfu_computed_pct'],
+             packed_attention=pk and pk['attention'])
     s['speedup'] = (pk['samples_per_s'] / ps['samples_per_s']) if pk and ps else None
     # The speedup packing would give at equal MFU: model FLOPs per sample, per-sample / packed.
     s['flop_ratio'] = (ps['gflop_per_sample'] / pk['gflop_per_sample']) if pk and ps else None
     s['goal_speedup_5x'] = None if s['speedup'] is None else bool(s['speedup'] >= 5)
     if name == 'base':
       s['goal_mfu_40'] = None if pk is None else bool(pk['mfu_pct'] >= 40)
-    out[name] = s
+    out[name + (f' [{var}]' if var else '')] = s
   return out
+
+
+ATTENTION_VARIANTS = ('dense', 'blocked')
+
+
+def parse_variants(text: str) -> list[str]:
+  """--attention: comma-separated 'dense', 'blocked' or 'blocked:BLOCK' ('' = as the
+  environment says); raises ValueError naming a bad one."""
+  out = [v.strip() for v in text.split(',') if v.strip()]
+  for v in out:
+    kind, _, block = v.partition(':')
+    if kind not in ATTENTION_VARIANTS or (block and kind != 'blocked'):
+      raise ValueError(f"--attention variant {v!r}: expected 'dense', 'blocked' or 'blocked:BLOCK'")
+    if block:
+      with _packed_env(v):
+        layers.packed_block_size()  # the same check as the forward's
+  return out or ['']
+
+
+@contextlib.contextmanager
+def _packed_env(variant: str):
+  """$NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK set to `variant` inside the block."""
+  names = (layers.PACKED_ENV, layers.PACKED_BLOCK_ENV)
+  old = {k: os.environ.get(k) for k in names}
+  if variant:
+    kind, _, block = variant.partition(':')
+    os.environ[layers.PACKED_ENV] = kind
+    if block:
+      os.environ[layers.PACKED_BLOCK_ENV] = block
+  try:
+    yield
+  finally:
+    for k, v in old.items():
+      if v is None:
+        os.environ.pop(k, None)
+      else:
+        os.environ[k] = v
 
 
 def _cell(v: Any) -> str:
@@ -399,7 +471,8 @@ def _cell(v: Any) -> str:
 
 
 COLUMNS = ['preset', 'mode', 'bucket', 'batch', 'samples_per_step', 'seq_len', 'frames', 'step_ms',
-           'samples_per_s', 'tokens_per_s', 'tflop_per_step', 'mfu_pct', 'mfu_useful_pct', 'error']
+           'samples_per_s', 'tokens_per_s', 'tflop_per_step', 'attention', 'mfu_pct', 'mfu_useful_pct',
+           'mfu_computed_pct', 'error']
 
 
 def table(rows: list[Row]) -> str:
@@ -438,9 +511,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
                   help='model config override, e.g. --set llm.depth=4 (repeatable)')
   ap.add_argument('--peak-n', type=int, default=8192 if on_gpu else 512, help='matmul size for the peak rate')
+  ap.add_argument('--attention', default='',
+                  help="packed attention variants, comma-separated: 'dense', 'blocked', 'blocked:BLOCK' "
+                       "(one packed row each, in one process; the per-sample pass runs with the first; "
+                       "default: as $NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK say)")
   ap.add_argument('--seed', type=int, default=0)
   ap.add_argument('--out', default='bench_train.json')
   args = ap.parse_args(argv)
+  try:
+    args.variants = parse_variants(args.attention)
+  except ValueError as e:
+    ap.error(str(e))
   if args.sample_batch is None:
     args.sample_batch = args.batch * args.queries
   for name, lo in (('batch', 1), ('sample_batch', 1), ('traj_len', 1), ('queries', 1), ('instr_len', 1),
@@ -470,14 +551,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     except ValueError as e:
       rows.append(_emit(dict(preset=name, mode='config', error=str(e))))
       continue
-    rows += bench_preset(name, cfg, args, peak['flops_per_s'])
+    for i, var in enumerate(args.variants):
+      with _packed_env(var):
+        rows += bench_preset(name, cfg, args, peak['flops_per_s'], per_sample=args.per_sample and i == 0,
+                             variant=var)
   result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
                 args=vars(args), matmul_peak=peak, rows=rows, summary=summarize(rows))
   print(head)
   print(table(rows))
   for name, s in result['summary'].items():
     sp = 'n/a' if s['speedup'] is None else f'{s["speedup"]:.2f}x'
-    mfu = 'n/a' if s['packed_mfu_pct'] is None else f'{s["packed_mfu_pct"]:.1f}%'
+    mfu = 'n/a' if s['packed_mfu_pct'] is None else (
+        f'{s["packed_mfu_pct"]:.1f}% (allowed pairs {s["packed_mfu_useful_pct"]:.1f}%, computed pairs '
+        f'{s["packed_mfu_computed_pct"]:.1f}%; attention {s["packed_attention"]})')
     goals = {k: v for k, v in s.items() if k.startswith('goal')}
     fr = 'n/a' if s['flop_ratio'] is None else f'{s["flop_ratio"]:.2f}x'
     print(f'{name}: packed / per-sample samples/s = {sp} (model FLOPs per sample ratio {fr}); '

@@ -28,7 +28,7 @@ above. Exact: where some query block needs more than K key blocks, `BlockMask.ok
 and the dense path runs instead (`lax.cond`). Whether the packed forward uses it is
 $NAVID_PACKED_ATTENTION at trace time: `auto` (default: blocked on CPU, where XLA's dense
 path computes every pair; dense on GPU, where cuDNN's flash kernel is not yet compared
-with it), `dense` or `blocked`.
+with it), `dense` or `blocked`; the block size is $NAVID_PACKED_BLOCK (default 32).
 """
 from __future__ import annotations
 
@@ -47,6 +47,8 @@ ATTENTION_ENV = 'NAVID_ATTENTION'
 ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
 PACKED_ENV = 'NAVID_PACKED_ATTENTION'
 PACKED_IMPLS = ('auto', 'dense', 'blocked')
+PACKED_BLOCK_ENV = 'NAVID_PACKED_BLOCK'
+PACKED_BLOCK_DEFAULT = 32
 
 
 class BlockMask(NamedTuple):
@@ -66,6 +68,19 @@ def packed_blocked() -> bool:
   if choice == 'auto':
     return jax.default_backend() == 'cpu'
   return choice == 'blocked'
+
+
+def packed_block_size() -> int:
+  """Query/key block of the packed forward's block-sparse attention ($NAVID_PACKED_BLOCK,
+  default 32): a multiple of 8 (cuDNN needs even lengths), at least 8."""
+  raw = os.environ.get(PACKED_BLOCK_ENV, '') or str(PACKED_BLOCK_DEFAULT)
+  try:
+    block = int(raw)
+  except ValueError:
+    block = 0
+  if block < 8 or block % 8:
+    raise ValueError(f'{PACKED_BLOCK_ENV}={raw!r}: expected a multiple of 8, at least 8')
+  return block
 
 
 def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None) -> BlockMask:

@@ -137,18 +137,31 @@ def sequence_embeds(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, 
   return jax.vmap(sequence.assemble)(meta, text, hist_BFND, cur_BFND)
 
 
-ATTN_BLOCK = 32  # query/key block of the packed forward's block-sparse attention
-
-
-def packed_key_blocks(cfg: NaVidConfig, block: int) -> int:
+def packed_key_blocks(cfg: NaVidConfig, block: int, frames: int | None = None) -> int:
   """Key blocks each query block of a packed sequence keeps (`layers.block_mask`'s K): a
   block may straddle two branches, so two history windows (prefix included) and one
   branch (the current frame, the navigation prompt with the longest instruction, the
   longest answer; about 200 tokens of prompt text allowed for), plus partial blocks at each
-  edge. A batch that needs more runs the dense path (exact either way)."""
-  window = 8 + (cfg.history_capacity + 1) * cfg.tokens_per_history_frame
+  edge. With `frames` (the batch's frame count, static) the two windows are capped by the
+  whole trunk: the prefix and at most frames - 1 history frames. A batch that needs more
+  runs the dense path (exact either way)."""
+  nh = cfg.tokens_per_history_frame
+  trunk = 2 * math.ceil((8 + (cfg.history_capacity + 1) * nh) / block)
+  if frames is not None:
+    trunk = min(trunk, math.ceil((8 + frames * nh) / block) + 1)
   branch = cfg.tokens_per_current_frame + 16 + 2 * cfg.max_instruction_len + cfg.max_answer_len + 192
-  return 2 * math.ceil(window / block) + math.ceil(branch / block) + 3
+  return trunk + math.ceil(branch / block) + 3
+
+
+def packed_attention_plan(cfg: NaVidConfig, seq_len: int, frames: int | None) -> tuple[int, int] | None:
+  """(block, K) where the packed forward computes its attention block-sparse
+  ($NAVID_PACKED_ATTENTION, $NAVID_PACKED_BLOCK), None where it runs dense: switched off,
+  or K blocks would cover the whole sequence (nothing to skip)."""
+  if not layers.packed_blocked():
+    return None
+  block = layers.packed_block_size()
+  kb = packed_key_blocks(cfg, block, frames)
+  return (block, kb) if kb < math.ceil(seq_len / block) else None
 
 
 def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
@@ -156,9 +169,9 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
   """Full (no-cache) forward over assembled sequences -> (logits [B,T,V] fp32, hidden [B,T,D])."""
   emb = sequence_embeds(params, cfg, meta, hist_BFND, cur_BFND)
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  kb = packed_key_blocks(cfg, ATTN_BLOCK)
-  if layers.packed_blocked() and kb < math.ceil(mask.shape[-1] / ATTN_BLOCK):  # else nothing to skip
-    mask = layers.block_mask(mask, ATTN_BLOCK, kb)
+  plan = packed_attention_plan(cfg, mask.shape[-1], None if hist_BFND is None else hist_BFND.shape[1])
+  if plan is not None:
+    mask = layers.block_mask(mask, *plan)
   logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
                                   dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
   return logits, hidden

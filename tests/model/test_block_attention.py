@@ -85,6 +85,37 @@ def test_block_mask_checks_and_switch(monkeypatch):
   monkeypatch.setenv(layers.PACKED_ENV, 'sparse')
   with pytest.raises(ValueError, match=r"NAVID_PACKED_ATTENTION='sparse' unknown; expected one of"):
     layers.packed_blocked()
+  monkeypatch.delenv(layers.PACKED_BLOCK_ENV, raising=False)
+  assert layers.packed_block_size() == 32
+  monkeypatch.setenv(layers.PACKED_BLOCK_ENV, '128')
+  assert layers.packed_block_size() == 128
+  for bad in ('12', '0', 'big'):
+    monkeypatch.setenv(layers.PACKED_BLOCK_ENV, bad)
+    with pytest.raises(ValueError, match=f"NAVID_PACKED_BLOCK='{bad}': expected a multiple of 8, at least 8"):
+      layers.packed_block_size()
+
+
+def test_key_blocks_capped_by_the_frames_and_hold_real_packs(monkeypatch):
+  """K with the batch's frame count: never above the frame-free bound, smaller where the
+  trajectory is shorter than two windows, and still enough for every query block of real
+  packed masks (no dense fallback) at blocks of 16, 32, 64 and 128."""
+  cfg, _ = helpers.tiny()
+  tok = helpers.tokenizer()
+  tp = sequence.Template.build(tok, cfg)
+  ins = tok.encode_instruction(helpers.TEXTS[0], cfg.max_instruction_len)
+  for block in (16, 32, 64, 128):
+    free = model.packed_key_blocks(cfg, block)
+    assert model.packed_key_blocks(cfg, block, 10 * cfg.history_capacity) == free
+    assert model.packed_key_blocks(cfg, block, 2) <= free
+  assert model.packed_key_blocks(cfg, 16, 2) < model.packed_key_blocks(cfg, 16)
+  for frames in (6, 2 * cfg.history_capacity + 5):
+    br = [(int(t), tp.nav_prompt(ins[:5 + int(t) % 7]), actions.answer_ids(tok, actions.action_from_index(int(t) % 10)))
+          for t in np.linspace(0, frames - 1, 7).astype(int)]
+    meta = sequence.stack([sequence.pack_trajectory(tp, br)])
+    mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+    for block in (16, 32, 64, 128):
+      kb = model.packed_key_blocks(cfg, block, frames)
+      assert bool(layers.block_mask(mask, block, kb).ok), (frames, block, kb)
 
 
 def test_packed_forward_blocked_equals_dense(monkeypatch):
@@ -98,11 +129,14 @@ def test_packed_forward_blocked_equals_dense(monkeypatch):
   br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 3, 6, 9)]
   meta = sequence.stack([sequence.pack_trajectory(tp, br)])
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  kb = model.packed_key_blocks(cfg, model.ATTN_BLOCK)
-  assert kb < mask.shape[-1] // model.ATTN_BLOCK             # long enough for blocks to be skipped
-  assert bool(layers.block_mask(mask, model.ATTN_BLOCK, kb).ok)
+  monkeypatch.setenv(layers.PACKED_ENV, 'blocked')
+  monkeypatch.delenv(layers.PACKED_BLOCK_ENV, raising=False)
+  block, kb = model.packed_attention_plan(cfg, mask.shape[-1], f)
+  assert block == layers.PACKED_BLOCK_DEFAULT and kb == model.packed_key_blocks(cfg, block, f)
+  assert kb < mask.shape[-1] // block                        # long enough for blocks to be skipped
+  assert bool(layers.block_mask(mask, block, kb).ok)
   short = sequence.stack([sequence.pack_trajectory(tp, br[:1])])   # one branch: K covers it all
-  assert kb >= -(-short.ids.shape[-1] // model.ATTN_BLOCK)
+  assert model.packed_attention_plan(cfg, short.ids.shape[-1], 1) is None
   frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
   ids, msk = helpers.instruction_arrays(cfg, [ins])
   hist, cur = model.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))

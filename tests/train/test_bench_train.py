@@ -75,7 +75,27 @@ def test_step_flops_formula():
   assert f1['attn'] == 12 * cfg.llm.depth * 100 ** 2 * cfg.llm.width
   f2 = bench_train.step_flops(cfg, counts, 2, 100, 3, mask_density=0.5)
   assert f2['llm'] == 2 * f1['llm'] and f2['vision'] > 0
-  assert np.isclose(f2['useful'], f2['total'] - 0.5 * f2['attn'])
+  assert np.isclose(f2['useful'], f2['total'] - 0.5 * f2['attn']) and f2['computed'] == f2['total']
+  f3 = bench_train.step_flops(cfg, counts, 2, 100, 3, mask_density=0.5, computed_density=0.75)
+  assert np.isclose(f3['computed'], f3['total'] - 0.25 * f3['attn'])
+
+
+def test_attention_plan(monkeypatch):
+  """The row says how the forward computes attention: dense (every pair), or blocked with
+  its block and K and the share of the [T, T] pairs computed, which covers the allowed ones."""
+  cfg = get_config('tiny')
+  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tp = sequence.Template.build(tok, cfg)
+  trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
+  b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
+  monkeypatch.setenv('NAVID_PACKED_ATTENTION', 'dense')
+  assert bench_train.attention_plan(cfg, b.meta, st['frames']) == dict(attention='dense', computed_density=1.0)
+  monkeypatch.setenv('NAVID_PACKED_ATTENTION', 'blocked')
+  monkeypatch.setenv('NAVID_PACKED_BLOCK', '16')
+  p = bench_train.attention_plan(cfg, b.meta, st['frames'])
+  assert p['attention'] == 'blocked' and p['attn_block'] == 16
+  assert p['attn_key_blocks'] == model.packed_key_blocks(cfg, 16, st['frames'])
+  assert bench_train.mask_density(b.meta, cfg.history_capacity) < p['computed_density'] < 1
 
 
 def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
@@ -116,6 +136,25 @@ def test_packed_profiled(stub_step, tmp_path):
   k = row['kernels']
   assert k['iters'] == row['iters'] and k['busy_us_per_iter'] >= 0 and isinstance(k['kernels'], list)
   assert len(stub_step) == 2  # --warmup 0, --iters 1: one timed step, then one profiled
+
+
+def test_attention_variants_one_process(stub_step, tmp_path):
+  """--attention: one packed row per variant with the environment set while it runs (and
+  restored after), the per-sample pass once, and each variant's speedup against it."""
+  import os
+  before = os.environ.get('NAVID_PACKED_ATTENTION')
+  res = bench_train.main(SMALL + ['--buckets', '1', '--attention', 'dense,blocked:16', '--out', str(tmp_path / 'b.json')])
+  rows = res['rows']
+  assert [(r['mode'], r['variant']) for r in rows] == [('packed', 'dense'), ('per_sample', 'dense'),
+                                                       ('per_sample', 'dense'), ('packed', 'blocked:16')]
+  assert rows[0]['attention'] == 'dense' and rows[-1]['attn_block'] == 16
+  assert rows[-1]['attention'] in ('blocked', 'dense')  # too short a pack to skip blocks: dense
+  assert set(res['summary']) == {'tiny [dense]', 'tiny [blocked:16]'}
+  assert all(s['speedup'] > 0 for s in res['summary'].values())
+  assert os.environ.get('NAVID_PACKED_ATTENTION') == before
+  for bad in ('sparse', 'dense:64', 'blocked:12'):
+    with pytest.raises(SystemExit):
+      bench_train.parse_args(['--attention', bad])
 
 
 def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
