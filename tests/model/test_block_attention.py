@@ -95,10 +95,17 @@ def test_block_mask_checks_and_switch(monkeypatch):
       layers.packed_block_size()
 
 
-def test_key_blocks_capped_by_the_frames_and_hold_real_packs(monkeypatch):
+def _needed_key_blocks(mask, block):
+  """Most key blocks any query block of a bool mask [B,T,S] needs (numpy)."""
+  b, t, s = mask.shape
+  m = np.pad(mask, ((0, 0), (0, -t % block), (0, -s % block)))
+  return int(m.reshape(b, m.shape[1] // block, block, m.shape[2] // block, block).any((2, 4)).sum(-1).max())
+
+
+def test_key_blocks_capped_by_the_frames_and_hold_real_packs():
   """K with the batch's frame count: never above the frame-free bound, smaller where the
   trajectory is shorter than two windows, and still enough for every query block of real
-  packed masks (no dense fallback) at blocks of 16, 32, 64 and 128."""
+  packed masks (no dense fallback) at blocks of 16 to 128."""
   cfg, _ = helpers.tiny()
   tok = helpers.tokenizer()
   tp = sequence.Template.build(tok, cfg)
@@ -112,10 +119,13 @@ def test_key_blocks_capped_by_the_frames_and_hold_real_packs(monkeypatch):
     br = [(int(t), tp.nav_prompt(ins[:5 + int(t) % 7]), actions.answer_ids(tok, actions.action_from_index(int(t) % 10)))
           for t in np.linspace(0, frames - 1, 7).astype(int)]
     meta = sequence.stack([sequence.pack_trajectory(tp, br)])
-    mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
+    mask = np.asarray(sequence.attention_mask(meta, meta, cfg.history_capacity))
     for block in (16, 32, 64, 128):
-      kb = model.packed_key_blocks(cfg, block, frames)
-      assert bool(layers.block_mask(mask, block, kb).ok), (frames, block, kb)
+      assert _needed_key_blocks(mask, block) <= model.packed_key_blocks(cfg, block, frames), (frames, block)
+  # the same count as block_mask's own check
+  kb = model.packed_key_blocks(cfg, 16, frames)
+  assert bool(layers.block_mask(jnp.asarray(mask), 16, kb).ok)
+  assert not bool(layers.block_mask(jnp.asarray(mask), 16, _needed_key_blocks(mask, 16) - 1).ok)
 
 
 def test_packed_forward_blocked_equals_dense(monkeypatch):
