@@ -446,7 +446,10 @@ def parse_variants(text: str) -> list[str]:
 
 @contextlib.contextmanager
 def _packed_env(variant: str):
-  """$NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK set to `variant` inside the block."""
+  """$NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK set to `variant` inside the block. Both
+  are read when a function is traced, and jax keeps a traced step across `jax.jit`
+  wrappers of the same function, so the trace caches are cleared on entry and exit: the
+  variant's step is traced anew (a different program, compiled once)."""
   names = (layers.PACKED_ENV, layers.PACKED_BLOCK_ENV)
   old = {k: os.environ.get(k) for k in names}
   if variant:
@@ -454,6 +457,7 @@ def _packed_env(variant: str):
     os.environ[layers.PACKED_ENV] = kind
     if block:
       os.environ[layers.PACKED_BLOCK_ENV] = block
+    jax.clear_caches()
   try:
     yield
   finally:
@@ -462,6 +466,8 @@ def _packed_env(variant: str):
         os.environ.pop(k, None)
       else:
         os.environ[k] = v
+    if variant:
+      jax.clear_caches()
 
 
 def _cell(v: Any) -> str:

@@ -157,6 +157,25 @@ def test_attention_variants_one_process(stub_step, tmp_path):
       bench_train.parse_args(['--attention', bad])
 
 
+def test_each_variant_traces_its_own_program():
+  """jax keeps a traced function across jax.jit wrappers, and the attention switches are
+  read at trace time: inside each variant the same jitted forward must trace anew (the
+  blocked one holds a cond per LLM layer, the dense one none)."""
+  cfg = get_config('tiny')
+  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tp = sequence.Template.build(tok, cfg)
+  trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
+  b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
+  params = model.abstract_params(cfg)
+  f = jax.jit(lambda p, bt: model.loss_fn(p, cfg, bt)[0])
+  conds = {}
+  for var in ('dense', 'blocked:16', 'dense'):
+    with bench_train._packed_env(var):
+      text = f.lower(params, b).as_text()
+    conds.setdefault(var, []).append(text.count('stablehlo.case') + text.count('stablehlo.if'))
+  assert conds['blocked:16'][0] - conds['dense'][0] == cfg.llm.depth and conds['dense'][0] == conds['dense'][1]
+
+
 def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
   def boom(*a, **k):
     raise MemoryError('RESOURCE_EXHAUSTED: fake OOM')
