@@ -439,8 +439,7 @@ def parse_variants(text: str) -> list[str]:
     if kind not in ATTENTION_VARIANTS or (block and kind != 'blocked'):
       raise ValueError(f"--attention variant {v!r}: expected 'dense', 'blocked' or 'blocked:BLOCK'")
     if block:
-      with _packed_env(v):
-        layers.packed_block_size()  # the same check as the forward's
+      layers.packed_block_size(block)  # the same check as the forward's
   return out or ['']
 
 

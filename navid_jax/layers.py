@@ -70,10 +70,11 @@ def packed_blocked() -> bool:
   return choice == 'blocked'
 
 
-def packed_block_size() -> int:
+def packed_block_size(raw: str | None = None) -> int:
   """Query/key block of the packed forward's block-sparse attention ($NAVID_PACKED_BLOCK,
-  default 32): a multiple of 8 (cuDNN needs even lengths), at least 8."""
-  raw = os.environ.get(PACKED_BLOCK_ENV, '') or str(PACKED_BLOCK_DEFAULT)
+  default 32; or `raw` when given): a multiple of 8 (cuDNN needs even lengths), at least 8."""
+  if raw is None:
+    raw = os.environ.get(PACKED_BLOCK_ENV, '') or str(PACKED_BLOCK_DEFAULT)
   try:
     block = int(raw)
   except ValueError:
