@@ -46,12 +46,10 @@ with the history (traj_len * Nh, ViT per frame) against the branch (prompt, Nc) 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import functools
 import json
 import math
-import os
 import traceback
 from typing import Any
 
@@ -61,7 +59,7 @@ import numpy as np
 
 from navid_jax import actions, layers, model, profiling, sequence, train_state
 from navid_jax.bench_model import time_fn
-from navid_jax.config import PRESETS, SPECIAL_TOKENS, NaVidConfig, override
+from navid_jax.config import PRESETS, SPECIAL_TOKENS, NaVidConfig, check_packed_block, override
 
 Row = dict[str, Any]
 VOCAB_CAP = 4096
@@ -432,41 +430,25 @@ ATTENTION_VARIANTS = ('dense', 'blocked')
 
 def parse_variants(text: str) -> list[str]:
   """--attention: comma-separated 'dense', 'blocked' or 'blocked:BLOCK' ('' = as the
-  environment says); raises ValueError naming a bad one."""
+  config says); raises ValueError naming a bad one."""
   out = [v.strip() for v in text.split(',') if v.strip()]
   for v in out:
     kind, _, block = v.partition(':')
     if kind not in ATTENTION_VARIANTS or (block and kind != 'blocked'):
       raise ValueError(f"--attention variant {v!r}: expected 'dense', 'blocked' or 'blocked:BLOCK'")
     if block:
-      layers.packed_block_size(block)  # the same check as the forward's
+      check_packed_block(block)
   return out or ['']
 
 
-@contextlib.contextmanager
-def _packed_env(variant: str):
-  """$NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK set to `variant` inside the block. Both
-  are read when a function is traced, and jax keeps a traced step across `jax.jit`
-  wrappers of the same function, so the trace caches are cleared on entry and exit: the
-  variant's step is traced anew (a different program, compiled once)."""
-  names = (layers.PACKED_ENV, layers.PACKED_BLOCK_ENV)
-  old = {k: os.environ.get(k) for k in names}
-  if variant:
-    kind, _, block = variant.partition(':')
-    os.environ[layers.PACKED_ENV] = kind
-    if block:
-      os.environ[layers.PACKED_BLOCK_ENV] = block
-    jax.clear_caches()
-  try:
-    yield
-  finally:
-    for k, v in old.items():
-      if v is None:
-        os.environ.pop(k, None)
-      else:
-        os.environ[k] = v
-    if variant:
-      jax.clear_caches()
+def variant_config(cfg: NaVidConfig, variant: str) -> NaVidConfig:
+  """cfg with the packed attention of an --attention variant ('' leaves it). The fields are
+  static, so each variant's step is its own traced program."""
+  if not variant:
+    return cfg
+  kind, _, block = variant.partition(':')
+  return dataclasses.replace(cfg, packed_attention=kind,
+                             packed_block=check_packed_block(block) if block else cfg.packed_block)
 
 
 def _cell(v: Any) -> str:
@@ -519,7 +501,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--attention', default='',
                   help="packed attention variants, comma-separated: 'dense', 'blocked', 'blocked:BLOCK' "
                        "(one packed row each, in one process; the per-sample pass runs with the first; "
-                       "default: as $NAVID_PACKED_ATTENTION / $NAVID_PACKED_BLOCK say)")
+                       "default: as the config says, --set packed_attention=... packed_block=...)")
   ap.add_argument('--seed', type=int, default=0)
   ap.add_argument('--out', default='bench_train.json')
   args = ap.parse_args(argv)
@@ -557,9 +539,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
       rows.append(_emit(dict(preset=name, mode='config', error=str(e))))
       continue
     for i, var in enumerate(args.variants):
-      with _packed_env(var):
-        rows += bench_preset(name, cfg, args, peak['flops_per_s'], per_sample=args.per_sample and i == 0,
-                             variant=var)
+      rows += bench_preset(name, variant_config(cfg, var), args, peak['flops_per_s'],
+                           per_sample=args.per_sample and i == 0, variant=var)
   result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
                 args=vars(args), matmul_peak=peak, rows=rows, summary=summarize(rows))
   print(head)

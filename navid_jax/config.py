@@ -122,6 +122,21 @@ class ActionConfig:
       raise ValueError(f'max_primitives must be >= 1, got {self.max_primitives}')
 
 
+PACKED_ATTENTION = ('auto', 'dense', 'blocked')
+
+
+def check_packed_block(block: Any) -> int:
+  """`block` (an int, or its text) as a packed-attention block size: a multiple of 8 (cuDNN
+  needs even lengths), at least 8; else ValueError naming it."""
+  try:
+    b = int(block) if not isinstance(block, (bool, float)) else 0
+  except (TypeError, ValueError):
+    b = 0
+  if b < 8 or b % 8:
+    raise ValueError(f'packed_block={block!r}: expected a multiple of 8, at least 8')
+  return b
+
+
 @dataclasses.dataclass(frozen=True)
 class NaVidConfig:
   vision: VisionConfig = VisionConfig()
@@ -143,6 +158,13 @@ class NaVidConfig:
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
   dtype: str = 'float32'         # compute dtype; params stay fp32
   remat: bool = False            # rematerialise LLM blocks in training
+  # Attention of the packed training forward (`model.packed_attention_plan`): 'auto' (blocked
+  # on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's flash
+  # kernel runs), 'dense' or 'blocked' (block-sparse, exact: `layers.block_mask`), with query
+  # and key blocks of packed_block tokens (a multiple of 8, at least 8). Static config, so a
+  # jitted step is traced once per value.
+  packed_attention: str = 'auto'
+  packed_block: int = 32
 
   def __post_init__(self):
     g = self.vision.grid
@@ -152,6 +174,9 @@ class NaVidConfig:
         raise ValueError(f'{name}={v} must divide the patch grid {g}')
     if self.dtype not in ('float32', 'bfloat16', 'float16'):
       raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'float16', got {self.dtype!r}")
+    if self.packed_attention not in PACKED_ATTENTION:
+      raise ValueError(f'packed_attention={self.packed_attention!r} unknown; expected one of {PACKED_ATTENTION}')
+    check_packed_block(self.packed_block)
 
   @property
   def compute_dtype(self) -> Any:

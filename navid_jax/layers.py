@@ -25,10 +25,12 @@ branch, about a tenth of the T x T pairs. `block_mask` finds, for every block of
 rows, the key blocks holding any allowed pair (at most K of them, K static), and
 `attention` computes each query block over only those keys, with the same function as
 above. Exact: where some query block needs more than K key blocks, `BlockMask.ok` is False
-and the dense path runs instead (`lax.cond`). Whether the packed forward uses it is
-$NAVID_PACKED_ATTENTION at trace time: `auto` (default: blocked on CPU, where XLA's dense
-path computes every pair; dense on GPU, where cuDNN's flash kernel is not yet compared
-with it), `dense` or `blocked`; the block size is $NAVID_PACKED_BLOCK (default 32).
+and the dense path runs instead (`lax.cond`). Whether the packed forward uses it is the
+config's `packed_attention` (`auto`, the default: blocked on CPU, where XLA's dense path
+computes every pair; dense on GPU, where cuDNN's flash kernel runs; or `dense`, `blocked`)
+with blocks of `packed_block` tokens (default 32): static fields, so `--set
+model.packed_attention=blocked model.packed_block=64` picks them and each value is its own
+traced program.
 """
 from __future__ import annotations
 
@@ -41,14 +43,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from navid_jax.config import PACKED_ATTENTION
+
 Dtype = Any
 NEG_INF = -1e30
 ATTENTION_ENV = 'NAVID_ATTENTION'
 ATTENTION_IMPLS = ('auto', 'xla', 'cudnn')
-PACKED_ENV = 'NAVID_PACKED_ATTENTION'
-PACKED_IMPLS = ('auto', 'dense', 'blocked')
-PACKED_BLOCK_ENV = 'NAVID_PACKED_BLOCK'
-PACKED_BLOCK_DEFAULT = 32
 
 
 class BlockMask(NamedTuple):
@@ -60,28 +60,14 @@ class BlockMask(NamedTuple):
   ok: jax.Array      # bool []: every allowed pair lies in its query block's K key blocks
 
 
-def packed_blocked() -> bool:
-  """Whether the packed forward uses block-sparse attention ($NAVID_PACKED_ATTENTION)."""
-  choice = os.environ.get(PACKED_ENV, 'auto') or 'auto'
-  if choice not in PACKED_IMPLS:
-    raise ValueError(f'{PACKED_ENV}={choice!r} unknown; expected one of {PACKED_IMPLS}')
+def packed_blocked(choice: str) -> bool:
+  """Whether a packed forward with `packed_attention=choice` runs block-sparse ('auto':
+  on CPU only)."""
+  if choice not in PACKED_ATTENTION:
+    raise ValueError(f'packed_attention={choice!r} unknown; expected one of {PACKED_ATTENTION}')
   if choice == 'auto':
     return jax.default_backend() == 'cpu'
   return choice == 'blocked'
-
-
-def packed_block_size(raw: str | None = None) -> int:
-  """Query/key block of the packed forward's block-sparse attention ($NAVID_PACKED_BLOCK,
-  default 32; or `raw` when given): a multiple of 8 (cuDNN needs even lengths), at least 8."""
-  if raw is None:
-    raw = os.environ.get(PACKED_BLOCK_ENV, '') or str(PACKED_BLOCK_DEFAULT)
-  try:
-    block = int(raw)
-  except ValueError:
-    block = 0
-  if block < 8 or block % 8:
-    raise ValueError(f'{PACKED_BLOCK_ENV}={raw!r}: expected a multiple of 8, at least 8')
-  return block
 
 
 def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None) -> BlockMask:

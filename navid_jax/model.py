@@ -155,11 +155,11 @@ def packed_key_blocks(cfg: NaVidConfig, block: int, frames: int | None = None) -
 
 def packed_attention_plan(cfg: NaVidConfig, seq_len: int, frames: int | None) -> tuple[int, int] | None:
   """(block, K) where the packed forward computes its attention block-sparse
-  ($NAVID_PACKED_ATTENTION, $NAVID_PACKED_BLOCK), None where it runs dense: switched off,
-  or K blocks would cover the whole sequence (nothing to skip)."""
-  if not layers.packed_blocked():
+  (cfg.packed_attention, cfg.packed_block), None where it runs dense: switched off, or K
+  blocks would cover the whole sequence (nothing to skip)."""
+  if not layers.packed_blocked(cfg.packed_attention):
     return None
-  block = layers.packed_block_size()
+  block = cfg.packed_block
   kb = packed_key_blocks(cfg, block, frames)
   return (block, kb) if kb < math.ceil(seq_len / block) else None
 

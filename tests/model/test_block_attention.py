@@ -1,6 +1,7 @@
 """Block-sparse attention of packed sequences (`layers.block_mask`): the same attention as
 the dense mask, forward and gradients, on real packed masks; the dense fallback where a
 query block needs more key blocks than it keeps; the packed forward's switch."""
+import dataclasses
 import importlib.util
 import pathlib
 
@@ -9,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navid_jax import actions, layers, model, sequence
+from navid_jax import actions, config, layers, model, sequence
+from navid_jax.config import get_config
 
 _spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
 helpers = importlib.util.module_from_spec(_spec)
@@ -66,7 +68,7 @@ def test_blocked_equals_dense_on_packed_masks_and_falls_back_exactly():
   assert pad_rows.any() and float(jnp.abs(out[jnp.asarray(pad_rows)]).max()) == 0.0
 
 
-def test_block_mask_checks_and_switch(monkeypatch):
+def test_block_mask_checks_and_switch():
   mask = jnp.asarray(np.tril(np.ones((10, 10), bool)))
   with pytest.raises(ValueError, match='block must be >= 1, got 0'):
     layers.block_mask(mask, 0)
@@ -76,23 +78,21 @@ def test_block_mask_checks_and_switch(monkeypatch):
   np.testing.assert_allclose(layers.attention(q, k, v, bm), layers.attention(q, k, v, mask), atol=1e-6)
   with pytest.raises(ValueError, match=r'BlockMask of a \[10,10\] mask used for T=6 queries and S=6 keys'):
     layers.attention(q[:, :6], k[:, :6], v[:, :6], bm)
-  monkeypatch.delenv(layers.PACKED_ENV, raising=False)
-  assert layers.packed_blocked() == (jax.default_backend() == 'cpu')
-  monkeypatch.setenv(layers.PACKED_ENV, 'dense')
-  assert not layers.packed_blocked()
-  monkeypatch.setenv(layers.PACKED_ENV, 'blocked')
-  assert layers.packed_blocked()
-  monkeypatch.setenv(layers.PACKED_ENV, 'sparse')
-  with pytest.raises(ValueError, match=r"NAVID_PACKED_ATTENTION='sparse' unknown; expected one of"):
-    layers.packed_blocked()
-  monkeypatch.delenv(layers.PACKED_BLOCK_ENV, raising=False)
-  assert layers.packed_block_size() == 32
-  monkeypatch.setenv(layers.PACKED_BLOCK_ENV, '128')
-  assert layers.packed_block_size() == 128
-  for bad in ('12', '0', 'big'):
-    monkeypatch.setenv(layers.PACKED_BLOCK_ENV, bad)
-    with pytest.raises(ValueError, match=f"NAVID_PACKED_BLOCK='{bad}': expected a multiple of 8, at least 8"):
-      layers.packed_block_size()
+  assert layers.packed_blocked('auto') == (jax.default_backend() == 'cpu')
+  assert not layers.packed_blocked('dense') and layers.packed_blocked('blocked')
+  with pytest.raises(ValueError, match=r"packed_attention='sparse' unknown; expected one of"):
+    layers.packed_blocked('sparse')
+  cfg = get_config('tiny')
+  assert cfg.packed_attention == 'auto' and cfg.packed_block == 32
+  assert config.override(cfg, ['packed_attention=blocked', 'packed_block=128']).packed_block == 128
+  with pytest.raises(ValueError, match=r"packed_attention='sparse' unknown"):
+    config.override(cfg, ['packed_attention=sparse'])
+  for bad in ('12', '0', 'big', 12, 4, 12.0, True):
+    with pytest.raises(ValueError, match=f"packed_block={bad!r}: expected a multiple of 8, at least 8"):
+      config.check_packed_block(bad)
+  with pytest.raises(ValueError, match="packed_block=12: expected a multiple of 8"):
+    dataclasses.replace(cfg, packed_block=12)
+  assert config.check_packed_block('64') == 64 == config.check_packed_block(64)
 
 
 def _needed_key_blocks(mask, block):
@@ -128,7 +128,7 @@ def test_key_blocks_capped_by_the_frames_and_hold_real_packs():
   assert not bool(layers.block_mask(jnp.asarray(mask), 16, _needed_key_blocks(mask, 16) - 1).ok)
 
 
-def test_packed_forward_blocked_equals_dense(monkeypatch):
+def test_packed_forward_blocked_equals_dense():
   """The training forward is the same with either switch (gradients: the attention-level
   test above); the tiny config's key-block budget holds this packed batch (no fallback)."""
   cfg, params = helpers.tiny()
@@ -139,10 +139,9 @@ def test_packed_forward_blocked_equals_dense(monkeypatch):
   br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 3, 6, 9)]
   meta = sequence.stack([sequence.pack_trajectory(tp, br)])
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
-  monkeypatch.setenv(layers.PACKED_ENV, 'blocked')
-  monkeypatch.delenv(layers.PACKED_BLOCK_ENV, raising=False)
+  cfg = dataclasses.replace(cfg, packed_attention='blocked')
   block, kb = model.packed_attention_plan(cfg, mask.shape[-1], f)
-  assert block == layers.PACKED_BLOCK_DEFAULT and kb == model.packed_key_blocks(cfg, block, f)
+  assert block == cfg.packed_block == 32 and kb == model.packed_key_blocks(cfg, block, f)
   assert kb < mask.shape[-1] // block                        # long enough for blocks to be skipped
   assert bool(layers.block_mask(mask, block, kb).ok)
   short = sequence.stack([sequence.pack_trajectory(tp, br[:1])])   # one branch: K covers it all
@@ -152,8 +151,8 @@ def test_packed_forward_blocked_equals_dense(monkeypatch):
   hist, cur = model.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
   got = {}
   for impl in ('dense', 'blocked'):
-    monkeypatch.setenv(layers.PACKED_ENV, impl)
-    fwd = lambda h, c: model.forward_sequence(params, cfg, meta, h, c)[0]
+    icfg = dataclasses.replace(cfg, packed_attention=impl)
+    fwd = lambda h, c: model.forward_sequence(params, icfg, meta, h, c)[0]
     got[impl] = jax.jit(fwd)(hist, cur)
     # wired: the blocked forward holds the lax.cond of blocked-or-dense, one per LLM layer
     assert str(jax.make_jaxpr(fwd)(hist, cur)).count(' cond[') == (cfg.llm.depth if impl == 'blocked' else 0)

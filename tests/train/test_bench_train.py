@@ -80,7 +80,7 @@ def test_step_flops_formula():
   assert np.isclose(f3['computed'], f3['total'] - 0.25 * f3['attn'])
 
 
-def test_attention_plan(monkeypatch):
+def test_attention_plan():
   """The row says how the forward computes attention: dense (every pair), or blocked with
   its block and K and the share of the [T, T] pairs computed, which covers the allowed ones."""
   cfg = get_config('tiny')
@@ -88,11 +88,9 @@ def test_attention_plan(monkeypatch):
   tp = sequence.Template.build(tok, cfg)
   trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
   b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
-  monkeypatch.setenv('NAVID_PACKED_ATTENTION', 'dense')
-  assert bench_train.attention_plan(cfg, b.meta, st['frames']) == dict(attention='dense', computed_density=1.0)
-  monkeypatch.setenv('NAVID_PACKED_ATTENTION', 'blocked')
-  monkeypatch.setenv('NAVID_PACKED_BLOCK', '16')
-  p = bench_train.attention_plan(cfg, b.meta, st['frames'])
+  dense = bench_train.variant_config(cfg, 'dense')
+  assert bench_train.attention_plan(dense, b.meta, st['frames']) == dict(attention='dense', computed_density=1.0)
+  p = bench_train.attention_plan(bench_train.variant_config(cfg, 'blocked:16'), b.meta, st['frames'])
   assert p['attention'] == 'blocked' and p['attn_block'] == 16
   assert p['attn_key_blocks'] == model.packed_key_blocks(cfg, 16, st['frames'])
   assert bench_train.mask_density(b.meta, cfg.history_capacity) < p['computed_density'] < 1
@@ -139,10 +137,8 @@ def test_packed_profiled(stub_step, tmp_path):
 
 
 def test_attention_variants_one_process(stub_step, tmp_path):
-  """--attention: one packed row per variant with the environment set while it runs (and
-  restored after), the per-sample pass once, and each variant's speedup against it."""
-  import os
-  before = os.environ.get('NAVID_PACKED_ATTENTION')
+  """--attention: one packed row per variant (its config's packed_attention and
+  packed_block), the per-sample pass once, and each variant's speedup against it."""
   res = bench_train.main(SMALL + ['--buckets', '1', '--attention', 'dense,blocked:16', '--out', str(tmp_path / 'b.json')])
   rows = res['rows']
   assert [(r['mode'], r['variant']) for r in rows] == [('packed', 'dense'), ('per_sample', 'dense'),
@@ -151,29 +147,39 @@ def test_attention_variants_one_process(stub_step, tmp_path):
   assert rows[-1]['attention'] in ('blocked', 'dense')  # too short a pack to skip blocks: dense
   assert set(res['summary']) == {'tiny [dense]', 'tiny [blocked:16]'}
   assert all(s['speedup'] > 0 for s in res['summary'].values())
-  assert os.environ.get('NAVID_PACKED_ATTENTION') == before
   for bad in ('sparse', 'dense:64', 'blocked:12'):
     with pytest.raises(SystemExit):
       bench_train.parse_args(['--attention', bad])
+  cfg = get_config('tiny')
+  assert bench_train.variant_config(cfg, '') is cfg
+  v = bench_train.variant_config(cfg, 'blocked:64')
+  assert (v.packed_attention, v.packed_block) == ('blocked', 64)
+  assert bench_train.variant_config(v, 'dense').packed_block == 64
 
 
 def test_each_variant_traces_its_own_program():
-  """jax keeps a traced function across jax.jit wrappers, and the attention switches are
-  read at trace time: inside each variant the same jitted forward must trace anew (the
-  blocked one holds a cond per LLM layer, the dense one none)."""
+  """The attention switches are static config: one jitted function of (params, batch, cfg)
+  with cfg static traces dense, blocked and dense again as distinct programs (the blocked
+  one holds a cond per LLM layer, the dense one none), and the second dense is a cache hit."""
   cfg = get_config('tiny')
   tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
   tp = sequence.Template.build(tok, cfg)
   trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
   b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
   params = model.abstract_params(cfg)
-  f = jax.jit(lambda p, bt: model.loss_fn(p, cfg, bt)[0])
+  traced = []
+
+  def loss(p, bt, c):
+    traced.append(c.packed_attention)
+    return model.loss_fn(p, c, bt)[0]
+
+  f = jax.jit(loss, static_argnums=2)
   conds = {}
   for var in ('dense', 'blocked:16', 'dense'):
-    with bench_train._packed_env(var):
-      text = f.lower(params, b).as_text()
+    text = f.lower(params, b, bench_train.variant_config(cfg, var)).as_text()
     conds.setdefault(var, []).append(text.count('stablehlo.case') + text.count('stablehlo.if'))
   assert conds['blocked:16'][0] - conds['dense'][0] == cfg.llm.depth and conds['dense'][0] == conds['dense'][1]
+  assert traced == ['dense', 'blocked']
 
 
 def test_failing_config_recorded(stub_step, monkeypatch, tmp_path):
