@@ -90,3 +90,30 @@ def test_cudnn_matches_xla_forward_and_grads(monkeypatch, t, s, n, k, h, masked)
     assert float(jnp.max(jnp.abs(o_c[1, 3]))) == 0.0
   for gx, gc in zip(g_x, g_c):
     assert float(jnp.max(jnp.abs(gc - gx))) <= 3e-2 * float(jnp.max(jnp.abs(gx)))
+
+
+def test_bench_traces_each_attention_choice_anew(monkeypatch):
+  """NAVID_ATTENTION is read at trace time, and jax keeps a traced function across jax.jit
+  wrappers of the same Python function: the benchmarks that time several choices in one
+  process (bench model's LLM rows, bench navid's encoder rows) must trace each choice anew,
+  or every row would time the first choice's program. Recorded here: the choice in force
+  at every trace of an attention over more than one query (on CPU `auto` runs XLA too; what
+  is checked is that it was traced under each)."""
+  from navid_jax import bench_model, bench_navid
+  from navid_jax.config import PRESETS
+  seen = []
+  real = layers.attention_impl
+
+  def spy(q, k, v):
+    if q.shape[1] > 1 and isinstance(q, jax.core.Tracer):  # not the rows' own labels
+      seen.append(layers.os.environ.get(layers.ATTENTION_ENV))
+    return real(q, k, v)
+
+  monkeypatch.setattr(layers, 'attention_impl', spy)
+  monkeypatch.delenv(layers.ATTENTION_ENV, raising=False)
+  bench_model.bench_llm(PRESETS['tiny'].llm, 'tiny', prefill=(16,), iters=1, warmup=0, cache_slack=16,
+                        attention=('xla', 'auto'))
+  assert 'xla' in seen and 'auto' in seen and seen.index('auto') > seen.index('xla')
+  seen.clear()
+  bench_navid.bench_navid(PRESETS['tiny'], 'tiny', iters=1, warmup=0, full_t=2, attention=('xla', 'auto'))
+  assert 'xla' in seen and 'auto' in seen
