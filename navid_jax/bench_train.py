@@ -442,13 +442,13 @@ def parse_variants(text: str) -> list[str]:
 
 
 def variant_config(cfg: NaVidConfig, variant: str) -> NaVidConfig:
-  """cfg with the packed attention of an --attention variant ('' leaves it). The fields are
-  static, so each variant's step is its own traced program."""
+  """cfg with the packed attention of an --attention variant (as `parse_variants` checked
+  it; '' leaves cfg). The fields are static, so each variant's step is its own traced
+  program."""
   if not variant:
     return cfg
   kind, _, block = variant.partition(':')
-  return dataclasses.replace(cfg, packed_attention=kind,
-                             packed_block=check_packed_block(block) if block else cfg.packed_block)
+  return dataclasses.replace(cfg, packed_attention=kind, packed_block=int(block) if block else cfg.packed_block)
 
 
 def _cell(v: Any) -> str:

@@ -1,5 +1,7 @@
 """The one attention function: implementation choice (NAVID_ATTENTION) and, on a GPU, the
 cuDNN flash path against the XLA path (forward and gradients, masks, GQA, odd lengths)."""
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,7 +108,7 @@ def test_bench_traces_each_attention_choice_anew(monkeypatch):
 
   def spy(q, k, v):
     if q.shape[1] > 1 and isinstance(q, jax.core.Tracer):  # not the rows' own labels
-      seen.append(layers.os.environ.get(layers.ATTENTION_ENV))
+      seen.append(os.environ.get(layers.ATTENTION_ENV))
     return real(q, k, v)
 
   monkeypatch.setattr(layers, 'attention_impl', spy)
