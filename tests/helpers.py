@@ -19,6 +19,12 @@ TEXTS = [
 ] * 20
 
 
+# One jitted program for the tests' whole-episode encodes (cfg static): eager, the tiny
+# ViT + Q-Former dispatch op by op, about 14 s a call cold on 2 cores against about 4 s
+# for the compile, and the cache then shares it across tests and runs.
+encode_episode = jax.jit(model.encode_episode, static_argnums=(1,))
+
+
 def cpu_devices_env(n: int) -> dict:
   """The environment for a subprocess on n CPU devices (the count is fixed when jax
   starts), keeping the XLA flags this process has (conftest's compile level)."""

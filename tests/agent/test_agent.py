@@ -57,7 +57,7 @@ def test_agent_logits_equal_from_scratch_forward(setup, batched):
   tok, cfg, params, ag, instr, frames, forced = setup
   _, infos, _ = batched
   ids, msk = helpers.instruction_arrays(cfg, instr)
-  hist, cur = model.encode_episode(params, cfg, frames, jnp.asarray(ids), jnp.asarray(msk))
+  hist, cur = helpers.encode_episode(params, cfg, frames, jnp.asarray(ids), jnp.asarray(msk))
   checked = 0
   for t in range(F):
     for b in range(3):
@@ -85,7 +85,7 @@ def test_prev_action_input_equals_from_scratch_forward(setup):
   ids, msk = helpers.instruction_arrays(cfg, instr[:2])
   prev = model.prev_primitives(prims)
   assert (prev[:, 0] == -1).all() and (prev[:, 1:] == prims[:, :-1]).all()
-  enc = lambda p: model.encode_episode(params, cfg, frames[:2], jnp.asarray(ids), jnp.asarray(msk), p)
+  enc = lambda p: helpers.encode_episode(params, cfg, frames[:2], jnp.asarray(ids), jnp.asarray(msk), p)
   hist, cur = enc(jnp.asarray(prev))
   hist0, cur0 = enc(jnp.full_like(jnp.asarray(prev), -1))
   checked = moved = 0
@@ -116,7 +116,7 @@ def test_candidate_scores_equal_from_scratch(setup):
   st = ag.reset(params, instr[:1])
   st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
   ids, msk = helpers.instruction_arrays(cfg, instr[:1])
-  hist, cur = model.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
+  hist, cur = helpers.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
   sums, aligned = [], []
   for a in actions.all_actions(cfg.actions):
     ans = actions.answer_ids(tok, a, cfg.actions)
@@ -207,7 +207,7 @@ def test_greedy_decoding_matches_argmax_chain(setup):
   st, prim, info = greedy.act(params, st, frames[:1, 0], jax.random.key(0))
   # Reference: greedy decoding by repeated full forwards.
   ids, msk = helpers.instruction_arrays(cfg, instr[:1])
-  hist, cur = model.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
+  hist, cur = helpers.encode_episode(params, cfg, frames[:1, :1], jnp.asarray(ids), jnp.asarray(msk))
   answer = []
   for _ in range(3):
     m = sequence.build_step(greedy.tp, 0, greedy.tp.nav_prompt(instr[0]) + answer, length=L)

@@ -148,7 +148,7 @@ def test_packed_forward_blocked_equals_dense():
   assert model.packed_attention_plan(cfg, short.ids.shape[-1], 1) is None
   frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
   ids, msk = helpers.instruction_arrays(cfg, [ins])
-  hist, cur = model.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
+  hist, cur = helpers.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
   got = {}
   for impl in ('dense', 'blocked'):
     icfg = dataclasses.replace(cfg, packed_attention=impl)

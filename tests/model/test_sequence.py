@@ -67,7 +67,7 @@ def test_packed_loss_equals_mean_of_step_losses(setup):
 
 def test_branch_logits_equal_step_logits(setup):
   tok, cfg, params, tp, branches, frames, ids, msk = setup
-  hist, cur = model.encode_episode(params, cfg, frames, ids, msk)
+  hist, cur = helpers.encode_episode(params, cfg, frames, ids, msk)
   pm = sequence.pack_trajectory(tp, branches, LEN)
   lg_p, _ = _fwd(params, cfg, jax.tree_util.tree_map(jnp.asarray, sequence.stack([pm])), hist, cur)
   for q, (t, p, a) in enumerate(branches):
@@ -82,7 +82,7 @@ def test_branch_gradients_are_isolated(setup):
   """Logits of branch q depend on the prefix and its window of history frames, never on
   another branch or a history frame at/after its current frame."""
   tok, cfg, params, tp, branches, frames, ids, msk = setup
-  hist, cur = model.encode_episode(params, cfg, frames, ids, msk)
+  hist, cur = helpers.encode_episode(params, cfg, frames, ids, msk)
   pm = sequence.pack_trajectory(tp, branches, LEN)
   meta = jax.tree_util.tree_map(jnp.asarray, sequence.stack([pm]))
   emb = model.sequence_embeds(params, cfg, meta, hist, cur)
@@ -169,7 +169,7 @@ def test_answer_weights_reweight_token_losses(setup):
   np.testing.assert_allclose(sequence.pack_trajectory(tp, [(t, p, a, [2.0] * len(a))], LEN).loss_w, plain.loss_w)
   # the loss is the weighted token cross-entropy
   b = _batch(m, frames, ids, msk)
-  logits, _ = _fwd(params, cfg, b.meta, *model.encode_episode(params, cfg, frames, ids, msk))
+  logits, _ = _fwd(params, cfg, b.meta, *helpers.encode_episode(params, cfg, frames, ids, msk))
   logp = jax.nn.log_softmax(logits[0], -1)
   sel = np.nonzero(m.target >= 0)[0]
   want = -np.sum(w * np.asarray(logp)[sel, m.target[sel]])
