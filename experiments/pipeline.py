@@ -220,11 +220,14 @@ def make_packs(branches: list[tuple], tp: sequence.Template, length: int, max_br
                max_answer: int) -> list[sequence.TokenMeta]:
   """Split a trajectory's branches into packed sequences of at most `max_branches`
   branches and `length` tokens (answers longer than max_answer tokens are cut at the end,
-  keeping </s>). A branch is (t, prompt, answer) or (t, prompt, answer, answer_weights)."""
+  keeping </s>). A branch is (t, prompt, answer[, answer_weights[, scale]])
+  (`sequence.pack_trajectory`)."""
   packs, cur = [], []
   cut = lambda x: list(x) if len(x) <= max_answer else list(x[:max_answer - 1]) + [x[-1]]
-  for t, p, a, *aw in branches:
-    br = (t, p, cut(a), *[cut(x) for x in aw])   # optional per-token weights cut alike
+  for t, p, a, *extra in branches:
+    if extra and extra[0] is not None:         # optional per-token weights cut alike
+      extra = [cut(extra[0])] + list(extra[1:])
+    br = (t, p, cut(a), *extra)
     alone = sequence.packed_length(tp, [(t, len(p), len(br[2]))])
     if alone > length:
       raise ValueError(f'a query branch at frame {t} needs {alone} tokens, over the pack length '

@@ -30,6 +30,10 @@ from sim import episodes as ep_lib
 from sim.config import SimConfig, get_sim_config
 
 
+BRANCH_DRAWS = ('subset', 'window')
+STOP_INDEX = actions.all_actions().index(actions.STOP_ACTION)   # stop's action label
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
   """What the job does, beyond the model (NaVidConfig), sim (SimConfig) and optimiser (TrainConfig)."""
@@ -54,6 +58,14 @@ class RunConfig:
   decision_weight: float = 1.0   # relative loss weight of an action answer's decision tokens
                                  # (kind, direction, amount: where the answers' trie branches)
                                  # against its template tokens; each branch still sums to 1
+  branch_draw: str = 'subset'    # which queries of a trajectory a pack trains on: 'subset',
+                                 # max_branches of them drawn uniformly (each query, the final
+                                 # stop too, as likely as any other), or 'window', a run of
+                                 # max_branches consecutive ones from a uniform start (until
+                                 # 2026-12-19: the last query, the stop, is then about
+                                 # (n - max_branches + 1) times rarer than a middle one)
+  stop_weight: float = 1.0       # loss weight of a stop-answer branch against another branch's 1
+                                 # (the stop is one query of ~25 in an episode)
   vision_warmup_steps: int = 0   # > 0: the ViT first learns the expert's action from frames
                                  # (navid_jax.vision_warmup), before the first training step
   vision_warmup_batch: int = 64
@@ -71,6 +83,10 @@ class RunConfig:
     self.warmup_config()  # its checks name the bad vision_warmup_* value
     if self.agree_train_episodes < 0:
       raise ValueError(f'RunConfig.agree_train_episodes={self.agree_train_episodes} must be >= 0')
+    if self.branch_draw not in BRANCH_DRAWS:
+      raise ValueError(f'RunConfig.branch_draw={self.branch_draw!r} unknown; expected one of {BRANCH_DRAWS}')
+    if not self.stop_weight > 0:
+      raise ValueError(f'RunConfig.stop_weight={self.stop_weight} must be > 0')
     if not self.decision_weight > 0:
       raise ValueError(f'RunConfig.decision_weight={self.decision_weight} must be > 0')
     if not self.time_limit_s >= 0:
@@ -227,9 +243,10 @@ def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
 
 def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
                   step: int | None = None, answers: list | None = None) -> tuple[list[int], list]:
-  """Branches of one pack of a stored trajectory: a random window of up to max_branches
-  action branches (answer ids and relative token weights from `answers`, the
-  `answer_table` of the run, computed here when None), or (by ratio) an
+  """Branches of one pack of a stored trajectory: up to max_branches action branches drawn
+  by run.branch_draw (answer ids and relative token weights from `answers`, the
+  `answer_table` of the run, computed here when None; stop answers weighted by
+  run.stop_weight), or (by ratio) an
   instruction-reasoning or a scene-QA pack; before training step run.cotrain_start, action
   branches only (`step` None: no such gate)."""
   cfg, rc = job.model, job.run
@@ -245,12 +262,16 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
     return ins, [(last, tp.text_prompt(tok, sequence.QA_PROMPT.format(instruction=q)), tok.encode(a, add_eos=True))]
   prompt = tp.nav_prompt(ins)
   qs = np.nonzero(traj['query'][:last + 1])[0]
-  start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
+  if rc.branch_draw == 'window':
+    start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
+    qs = qs[start:start + rc.max_branches]
+  elif len(qs) > rc.max_branches:
+    qs = np.sort(rng.choice(qs, rc.max_branches, replace=False))
   answers = answer_table(tok, cfg.actions, rc.decision_weight) if answers is None else answers
-  labels = [int(traj['action'][t]) for t in qs[start:start + rc.max_branches]]
+  labels = [int(traj['action'][t]) for t in qs]
   if any(not 0 <= a < len(answers) for a in labels):
     raise ValueError(f'stored action labels {labels} outside 0..{len(answers) - 1}')
-  return ins, [(int(t), prompt, *answers[a]) for t, a in zip(qs[start:start + rc.max_branches], labels)]
+  return ins, [(int(t), prompt, *answers[a], rc.stop_weight if a == STOP_INDEX else 1.0) for t, a in zip(qs, labels)]
 
 
 def answer_table(tok, acfg, decision_weight: float = 1.0) -> list[tuple[list[int], list[float]]]:
@@ -290,15 +311,18 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
 
 
 def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple[model.Batch, int]:
-  """`build_batch` from (trajectory, instruction ids, branches) per row: each row's first
-  pack (`pipeline.make_packs`), its frames padded to f_pad, the instructions padded. With
-  `rngs` (one generator a row) and run.prev_dropout > 0, each frame's previous primitive
-  is blanked with that chance; without them, none is."""
+  """`build_batch` from (trajectory, instruction ids, branches) per row: one pack of the
+  row's branches (`pipeline.make_packs`; where they need more than one, a random one with
+  `rngs`, so that no branch is likelier kept than another, else the first), its frames
+  padded to f_pad, the instructions padded. With `rngs` (one generator a row) and
+  run.prev_dropout > 0, each frame's previous primitive is blanked with that chance;
+  without them, none is."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, prev = [], [], []
   for j, (traj, _, br) in enumerate(rows):
-    metas.append(pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)[0])
+    packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
+    metas.append(packs[int(rngs[j].integers(len(packs)))] if rngs is not None and len(packs) > 1 else packs[0])
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)

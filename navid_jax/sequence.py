@@ -152,11 +152,15 @@ def _hist_frame(b: _Builder, tp: Template, k: int) -> None:
 
 
 def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int],
-            answer: Sequence[int] | None, answer_w: Sequence[float] | None = None) -> None:
+            answer: Sequence[int] | None, answer_w: Sequence[float] | None = None,
+            scale: float = 1.0) -> None:
   """Branch tokens for the query at frame t; `answer` (with its </s>) gets the loss.
   `answer_w` (optional, one relative weight per answer token, > 0): token n's loss weight
   is answer_w[n] / sum(answer_w), so a branch's weights still sum to 1; default equal
-  (1 / len(answer) each)."""
+  (1 / len(answer) each). `scale` (> 0) multiplies them: the branch then counts `scale`
+  times in the loss's weighted mean over branches (`model.loss_fn`)."""
+  if not scale > 0:
+    raise ValueError(f'branch scale must be > 0, got {scale}')
   pos = tp.hist_pos(t)
   def text(i):
     nonlocal pos
@@ -178,6 +182,7 @@ def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int
                          f'got {list(answer_w)}')
       total = float(sum(answer_w))
       ws = [float(x) / total for x in answer_w]
+    ws = [w * float(scale) for w in ws]
     # The token before each answer token predicts it.
     last = b.rows[-1]
     b.rows[-1] = last[:9] + (int(answer[0]), ws[0])
@@ -211,7 +216,8 @@ def build_step(tp: Template, t: int, prompt: Sequence[int], answer: Sequence[int
 def pack_trajectory(tp: Template, branches: Sequence[tuple], length: int | None = None) -> TokenMeta:
   """One packed sequence: prefix, every history frame the branches need (once), then one
   branch per (t, prompt_ids, answer_ids) with answer ids ending in </s>, or per
-  (t, prompt_ids, answer_ids, answer_weights) (relative per-token loss weights, `_branch`).
+  (t, prompt_ids, answer_ids, answer_weights[, scale]) (relative per-token loss weights,
+  None for equal ones, and the branch's weight in the loss, `_branch`).
 
   History frames 0 .. max_t - 1 are laid out once, in order (see `build_step` for why
   frames before the window are needed)."""
@@ -224,8 +230,10 @@ def pack_trajectory(tp: Template, branches: Sequence[tuple], length: int | None 
   _prefix(b, tp)
   for k in range(max(ts)):
     _hist_frame(b, tp, k)
-  for q, (t, prompt, answer, *aw) in enumerate(branches):
-    _branch(b, tp, t, q, prompt, answer, aw[0] if aw else None)
+  for q, (t, prompt, answer, *extra) in enumerate(branches):
+    if len(extra) > 2:
+      raise ValueError(f'a branch is (t, prompt, answer[, answer_weights[, scale]]), got {len(extra) + 3} fields')
+    _branch(b, tp, t, q, prompt, answer, *extra)
   return b.finish(length)
 
 
