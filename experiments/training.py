@@ -61,9 +61,10 @@ class RunConfig:
   branch_draw: str = 'subset'    # which queries of a trajectory a pack trains on: 'subset',
                                  # max_branches of them drawn uniformly (each query, the final
                                  # stop too, as likely as any other), or 'window', a run of
-                                 # max_branches consecutive ones from a uniform start (until
-                                 # 2026-12-19: the last query, the stop, is then about
-                                 # (n - max_branches + 1) times rarer than a middle one)
+                                 # max_branches consecutive ones from a uniform start, the
+                                 # first pack kept where they need several (the draw until
+                                 # 2026-12-19: the final stop is then rarely trained on;
+                                 # `python -m experiments.branch_stats` counts it)
   stop_weight: float = 1.0       # loss weight of a stop-answer branch against another branch's 1
                                  # (the stop is one query of ~25 in an episode)
   vision_warmup_steps: int = 0   # > 0: the ViT first learns the expert's action from frames
@@ -310,19 +311,28 @@ def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
   return rows_batch(job, tp, rows, f_pad, rngs)
 
 
+def row_pack(job: Job, tp, branches: list, rng: np.random.Generator | None = None) -> sequence.TokenMeta:
+  """The one pack a batch row trains on: where the branches need several packs
+  (`pipeline.make_packs`: run.pack_len, run.max_branches), with run.branch_draw 'subset' and
+  `rng` a random one, so that no branch is likelier kept than another; else the first (the
+  'window' draw's rule, which keeps the earliest queries)."""
+  packs = pipeline.make_packs(branches, tp, job.run.pack_len, job.run.max_branches, job.model.max_answer_len * 4)
+  if rng is not None and len(packs) > 1 and job.run.branch_draw == 'subset':
+    return packs[int(rng.integers(len(packs)))]
+  return packs[0]
+
+
 def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple[model.Batch, int]:
   """`build_batch` from (trajectory, instruction ids, branches) per row: one pack of the
-  row's branches (`pipeline.make_packs`; where they need more than one, a random one with
-  `rngs`, so that no branch is likelier kept than another, else the first), its frames
-  padded to f_pad, the instructions padded. With `rngs` (one generator a row) and
+  row's branches (`row_pack`, with the row's generator from `rngs`), its frames padded to
+  f_pad, the instructions padded. With `rngs` (one generator a row) and
   run.prev_dropout > 0, each frame's previous primitive is blanked with that chance;
   without them, none is."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, prev = [], [], []
   for j, (traj, _, br) in enumerate(rows):
-    packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, cfg.max_answer_len * 4)
-    metas.append(packs[int(rngs[j].integers(len(packs)))] if rngs is not None and len(packs) > 1 else packs[0])
+    metas.append(row_pack(job, tp, br, None if rngs is None else rngs[j]))
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)

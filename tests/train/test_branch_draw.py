@@ -81,7 +81,7 @@ def test_stop_weight_scales_the_stop_branch_in_the_loss(w):
 
 
 def test_a_row_keeps_a_random_one_of_its_packs():
-  """Branches that need two packs: with the row's generator either pack is kept (no branch
+  """Branches that need several packs: with the row's generator any pack is kept (no branch
   likelier than another); without one, the first."""
   job, tok, tp = _setup(max_branches=24, pack_len=640)
   traj = _traj(n_q=12)
@@ -95,6 +95,9 @@ def test_a_row_keeps_a_random_one_of_its_packs():
   kept = {first(training.rows_batch(job, tp, [(traj, ins, br)], 24, [np.random.default_rng(s)])[0])
           for s in range(64)}
   assert len(kept) == len(packs), kept
+  # the window draw keeps its first pack, as before the subset draw
+  wjob, _, _ = _setup(max_branches=24, pack_len=640, branch_draw='window')
+  assert first(training.rows_batch(wjob, tp, [(traj, ins, br)], 24, [np.random.default_rng(1)])[0]) == br[0][0]
 
 
 def test_bad_draw_or_weight_is_refused_by_name():
@@ -108,3 +111,23 @@ def test_bad_draw_or_weight_is_refused_by_name():
     sequence.pack_trajectory(tp, [(t, p, a, None, -1.0)], 1024)
   with pytest.raises(ValueError, match='6 fields'):
     sequence.pack_trajectory(tp, [(t, p, a, None, 1.0, 'x')], 1024)
+
+
+def test_branch_stats_counts_what_the_loss_sees(tmp_path):
+  """`experiments.branch_stats`: on trajectories whose branches need several packs, the
+  window draw keeps no final stop, the subset draw about as many as are labelled."""
+  from experiments import branch_stats
+  trajs = [_traj(n_q=12) for _ in range(6)]
+  got = {}
+  for draw in ('window', 'subset'):
+    job, tok, _ = _setup(max_branches=24, pack_len=640, branch_draw=draw)
+    got[draw] = branch_stats.branch_shares(job, tok, trajs, draws=8)
+  labels = got['subset']['labels']
+  assert labels['stop'] == pytest.approx(1 / 12) and labels['forward'] == pytest.approx(11 / 12)
+  assert got['window']['kept']['stop'] == 0.0 and got['window']['drawn']['stop'] == pytest.approx(1 / 12)
+  assert 0.03 < got['subset']['kept']['stop'] < 0.2
+  assert got['subset']['drawn_per_row'] == 12 and got['subset']['kept_per_row'] < 12
+  with pytest.raises(SystemExit, match='has no data'):
+    branch_stats.main(['--run-dir', str(tmp_path)])
+  with pytest.raises(ValueError, match='draws must be >= 1'):
+    branch_stats.branch_shares(job, tok, trajs, draws=0)
