@@ -160,7 +160,7 @@ class NaVidConfig:
   remat: bool = False            # rematerialise LLM blocks in training
   # Attention of the packed training forward (`model.packed_attention_plan`): 'auto' (blocked
   # on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's flash
-  # kernel runs), 'dense' or 'blocked' (block-sparse, exact: `layers.block_mask`), with query
+  # kernel beat blocked:128 by 1.21x on `small`, H200, experiments/BENCHMARKS.md), 'dense' or 'blocked' (block-sparse, exact: `layers.block_mask`), with query
   # and key blocks of packed_block tokens (a multiple of 8, at least 8). Static config, so a
   # jitted step is traced once per value.
   packed_attention: str = 'auto'
