@@ -337,16 +337,24 @@ def expert_agreement(roll: dict) -> dict:
   agent that always gives one answer can reach). With `primitives` (executed per step) also
   `agree_prev_prior`: the most frequent label for each previous primitive (none at step 0),
   the best any policy that sees only the previous primitive can reach (the bar for
-  model.prev_action: above it, the model reads more than its last action)."""
+  model.prev_action: above it, the model reads more than its last action). The stop, by
+  itself: `agree_stop` is the share of stop-labelled queries the agent answers `stop` (does
+  it stop where the expert does), `agree_false_stop` the share of the other queries it
+  answers `stop` (does it stop too soon), over `agree_stop_queries` stop labels (NaN where a
+  share has no queries)."""
   q = np.asarray(roll['queried'], bool)
   lab, mod = np.asarray(roll['labels'])[q], np.asarray(roll['model_actions'])[q]
   n = int(q.sum())
   with_prev = 'primitives' in roll
+  stop = lab == actions.STOP_INDEX
+  share = lambda x: float(np.mean(x)) if x.size else float('nan')
+  stops = dict(agree_stop=share(mod[stop] == actions.STOP_INDEX),
+               agree_false_stop=share(mod[~stop] == actions.STOP_INDEX), agree_stop_queries=int(stop.sum()))
   if n == 0:
-    out = dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0)
+    out = dict(agree=float('nan'), agree_prior=float('nan'), agree_queries=0, **stops)
     return dict(out, agree_prev_prior=float('nan')) if with_prev else out
   majority = lambda x: np.unique(x, return_counts=True)[1].max()
-  out = dict(agree=float(np.mean(lab == mod)), agree_prior=float(majority(lab) / n), agree_queries=n)
+  out = dict(agree=float(np.mean(lab == mod)), agree_prior=float(majority(lab) / n), agree_queries=n, **stops)
   if with_prev:
     prev = model.prev_primitives(roll['primitives'])[q]   # the one shift the model's input uses
     out['agree_prev_prior'] = float(sum(majority(lab[prev == v]) for v in np.unique(prev)) / n)

@@ -31,7 +31,7 @@ from sim.config import SimConfig, get_sim_config
 
 
 BRANCH_DRAWS = ('subset', 'window')
-STOP_INDEX = actions.all_actions().index(actions.STOP_ACTION)   # stop's action label
+STOP_INDEX = actions.STOP_INDEX   # stop's action label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -377,8 +377,8 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mes
              w_train: pipeline.Worlds | None = None) -> dict:
   """SR/SPL/NE/OS/TL/nDTW at the sim's success radius of the agent driving the worlds
   (`pipeline.rollout_agent` with beta 0, metrics only, no frames copied to the host); with
-  run.eval_agreement also `agree` / `agree_prior` / `agree_prev_prior`
-  (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving,
+  run.eval_agreement also `agree` / `agree_prior` / `agree_prev_prior` / `agree_stop` /
+  `agree_false_stop` (`pipeline.expert_agreement` of a rollout on the same worlds with the expert driving,
   beta 1: the same compiled rollout), and given `w_train` (training episodes)
   `agree_train` / `agree_train_prior` / `agree_train_prev_prior` the same way on those."""
   ag = agent_for(job.model, tok, agent_cfg) if agent_cfg is not None else job_agent(job, tok)
@@ -413,7 +413,8 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 
 TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
 TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn', 'agree',
-           'agree_prior', 'agree_prev_prior', 'agree_train', 'agree_train_prior', 'agree_train_prev_prior')
+           'agree_prior', 'agree_prev_prior', 'agree_stop', 'agree_false_stop', 'agree_train', 'agree_train_prior',
+           'agree_train_prev_prior', 'agree_train_stop', 'agree_train_false_stop')
 
 
 def tb_scalars(rec: dict) -> dict[str, float]:

@@ -53,6 +53,7 @@ class Action(NamedTuple):
 
 INVALID = Action(INVALID_KIND, 0)
 STOP_ACTION = Action(STOP, 1)
+STOP_INDEX = 0   # STOP_ACTION's index in all_actions(cfg), for every cfg: the label of a stop
 
 
 def num_actions(cfg: ActionConfig = ActionConfig()) -> int:

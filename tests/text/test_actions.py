@@ -25,7 +25,8 @@ def test_enumeration_and_indices(cfg):
   acts = A.all_actions(cfg)
   m = cfg.max_primitives
   assert len(acts) == A.num_actions(cfg) == 1 + 3 * m
-  assert acts[0] == A.STOP_ACTION and A.INVALID not in acts
+  assert acts[A.STOP_INDEX] == A.STOP_ACTION and A.action_index(A.STOP_ACTION, cfg) == A.STOP_INDEX
+  assert A.INVALID not in acts
   assert [a.kind for a in acts[1:]] == [A.FORWARD] * m + [A.LEFT] * m + [A.RIGHT] * m
   for i, a in enumerate(acts):
     assert A.action_index(a, cfg) == i and A.action_from_index(i, cfg) == a

@@ -9,7 +9,7 @@ import pytest
 
 from experiments import dagger_loop, pipeline, training
 from experiments import train as train_entry
-from navid_jax import data, model, tblog, train_state
+from navid_jax import actions, data, model, tblog, train_state
 
 OVR = dict(sim=dict(max_steps=40),
            # constant lr after its 1 warm-up step: test_loss_falls_on_collected_data reuses this
@@ -283,19 +283,38 @@ def test_expert_agreement_counts_live_queries_only():
               labels=np.array([[3, 3, 5, 3], [3, 0, 0, 0]]),
               model_actions=np.array([[3, 1, 3, 3], [7, 0, 0, 0]]))
   got = pipeline.expert_agreement(roll)
-  # queries: (3,3) (5,3) (3,3) (3,7): 2 of 4 agree; label 3 is 3 of 4
+  # queries: (3,3) (5,3) (3,3) (3,7): 2 of 4 agree; label 3 is 3 of 4; no stop label, no stop answer
+  stops = {k: got.pop(k) for k in ('agree_stop', 'agree_false_stop', 'agree_stop_queries')}
   assert got == dict(agree=0.5, agree_prior=0.75, agree_queries=4)
+  assert np.isnan(stops['agree_stop']) and stops['agree_false_stop'] == 0.0 and stops['agree_stop_queries'] == 0
   none = pipeline.expert_agreement(dict(roll, queried=np.zeros((2, 4), bool)))
   assert none['agree_queries'] == 0 and np.isnan(none['agree'])
+  assert none['agree_stop_queries'] == 0 and np.isnan(none['agree_stop']) and np.isnan(none['agree_false_stop'])
   # the previous executed primitive at each query: (-1, 1, 2) in row 0, -1 in row 1
   prims = np.array([[1, 1, 2, 0], [2, 0, 0, 0]])
   got = pipeline.expert_agreement(dict(roll, primitives=prims))
   # prev -1 -> labels (3, 3): 2; prev 1 -> (5): 1; prev 2 -> (3): 1; 4 of 4
-  assert got == dict(agree=0.5, agree_prior=0.75, agree_queries=4, agree_prev_prior=1.0)
+  assert got['agree_prev_prior'] == 1.0 and got['agree'] == 0.5
   prims = np.array([[1, 1, 1, 0], [2, 0, 0, 0]])  # prev 1 -> labels (5, 3): 1 of 2
   assert pipeline.expert_agreement(dict(roll, primitives=prims))['agree_prev_prior'] == 0.75
   assert np.isnan(pipeline.expert_agreement(dict(roll, primitives=prims, queried=np.zeros((2, 4), bool)))
                   ['agree_prev_prior'])
+
+
+def test_expert_agreement_of_the_stop():
+  S = actions.STOP_INDEX
+  # six live queries: labels stop, stop, stop, 3, 3, 5; answers stop, 3, stop, stop, 3, 5
+  roll = dict(queried=np.array([[True, True, True, False], [True, True, True, False]]),
+              labels=np.array([[S, 3, S, S], [S, 3, 5, S]]),
+              model_actions=np.array([[S, S, 3, S], [S, 3, 5, S]]))
+  got = pipeline.expert_agreement(roll)
+  # stop labels answered: (S,S) (S,3) (S,S): 2 of 3; other labels answered stop: (3,S): 1 of 3
+  assert got['agree_stop_queries'] == 3
+  assert got['agree_stop'] == pytest.approx(2 / 3) and got['agree_false_stop'] == pytest.approx(1 / 3)
+  assert got['agree'] == pytest.approx(4 / 6)
+  # column 3 of row 0 (a stop label answered stop) counts once it is a live query
+  got = pipeline.expert_agreement(dict(roll, queried=roll['queried'] | np.array([[0, 0, 0, 1], [0, 0, 0, 0]], bool)))
+  assert got['agree_stop_queries'] == 4 and got['agree_stop'] == pytest.approx(3 / 4)
 
 
 def test_bad_config_fails_at_start_naming_the_field():
