@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import dagger_loop, pipeline, training
+from experiments import fork as fork_entry
 from experiments import train as train_entry
 from navid_jax import actions, data, model, tblog, train_state
 
@@ -213,6 +214,50 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
   dagger_loop.run(job, dc, log=lambda s: None)
   ds.refresh()
   assert ds.num_samples == n
+
+
+def test_fork_at_an_earlier_checkpoint_continues_as_the_run_did(tmp_path, runs):
+  _, b, *_ = runs
+  assert train_state.all_steps(b) == [2, 4]
+  rec = fork_entry.fork(b, tmp_path / 'fork', step=2)
+  f = str(tmp_path / 'fork')
+  assert rec['step'] == 2 and train_state.all_steps(f) == [2] and json.load(open(os.path.join(f, 'fork.json')))['step'] == 2
+  assert sorted(_losses(f)) == [1, 2]  # the log up to the fork's step
+  assert data.Dataset(os.path.join(f, 'data')).num_trajectories == data.Dataset(os.path.join(b, 'data')).num_trajectories
+  tmpl = train_state.abstract_train_state(_job(b).model, _job(b).train)
+  (sf, _), (sb, _) = train_state.restore(f, 2, tmpl), train_state.restore(b, 2, tmpl)
+  for x, y in zip(jax.tree_util.tree_leaves(sf), jax.tree_util.tree_leaves(sb)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  # trained on from step 2, the fork takes run B's steps 3 and 4 again; B is untouched
+  training.run(_job(f, run=dict(agree_train_episodes=2)), log=lambda s: None)
+  np.testing.assert_allclose([_losses(f)[k] for k in (3, 4)], [_losses(b)[k] for k in (3, 4)], rtol=1e-5)
+  assert train_state.all_steps(b) == [2, 4]
+  # bad requests, named; nothing is written
+  with pytest.raises(ValueError, match=r'step=3 is not a committed checkpoint.*\[2, 4\]'):
+    fork_entry.fork(b, tmp_path / 'x', step=3)
+  with pytest.raises(ValueError, match="step='first'"):
+    fork_entry.fork(b, tmp_path / 'x', step='first')
+  with pytest.raises(FileExistsError, match='fork'):
+    fork_entry.fork(b, f, step=2)
+  (tmp_path / 'untrained').mkdir()
+  with pytest.raises(FileNotFoundError, match='no committed checkpoint'):
+    fork_entry.fork(tmp_path / 'untrained', tmp_path / 'x')
+  assert not os.path.exists(tmp_path / 'x') and not [n for n in os.listdir(tmp_path) if '.fork-' in n]
+
+
+def test_fork_before_a_dagger_round_leaves_its_data_out(tmp_path, runs):
+  a, *_ = runs
+  dc = dagger_loop.DaggerConfig(rounds=1, episodes_per_round=2, steps_per_round=1)
+  dagger_loop.run(_job(a), dc, log=lambda s: None)  # round 1 (trained to step 5), or skipped if done
+  assert train_state.all_steps(a)[-2:] == [4, 5]
+  full = data.Dataset(os.path.join(a, 'data'))
+  for step, rounds in ((4, []), (5, [1])):
+    rec = fork_entry.fork(a, tmp_path / f'f{step}', step=step)
+    ds = data.Dataset(os.path.join(tmp_path, f'f{step}', 'data'))
+    assert rec['dagger_rounds'] == rounds
+    assert [s['id'] for s in ds.shards] == [s['id'] for s in full.shards if set(s['rounds']) <= {0, *rounds}]
+    assert [r['round'] for r in dagger_loop.load_progress(str(tmp_path / f'f{step}'))] == rounds
+  assert any(s['id'].startswith('dagger1-') for s in full.shards)
 
 
 def test_non_finite_loss_stops_with_the_step(tmp_path, runs, monkeypatch):
