@@ -2,7 +2,7 @@
 (--run-dir DIR [--checkpoint best|latest|STEP] [--summaries N] | --baseline random|forward|expert [--expert-noise P [--expert-noise-move random|forward]]
 | --baseline seq2seq-rgb --run-dir DIR [--checkpoint ...]) [--preset tiny]
 [--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N] [--seed S] [--out DIR]
-[--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy]`.
+[--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy] [--stop-bias B]`.
 
 Runs N episodes per split batched on the device (step cap and forced stop at the sim
 config's max_steps), reports TL, NE, OS, SR, SPL, nDTW, SDTW at success radii 1 m and 3 m,
@@ -40,6 +40,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--max-steps', type=int, default=None, help='step cap; default: the sim preset')
   p.add_argument('--batch-size', type=int, default=64, help='worlds per device batch')
   p.add_argument('--decode', default='candidates', choices=('candidates', 'greedy'))
+  p.add_argument('--stop-bias', type=float, default=0.0,
+                 help="agent, candidate decoding: added to the stop answer's log-score (negative: stops less)")
   p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
   p.add_argument('--expert-noise', type=float, default=0.0,
                  help='expert baseline: chance per step that a random move replaces its primitive')
@@ -63,6 +65,8 @@ def main(argv: list[str]) -> int:
     problems.append(f'--baseline {a.baseline} takes no --run-dir (got {a.run_dir!r})')
   if a.summaries < 0 or (a.summaries and a.baseline is not None):
     problems.append(f'--summaries {a.summaries}: expected 0, or N >= 1 with a NaVid --run-dir and no --baseline')
+  if a.stop_bias and (a.baseline is not None or a.run_dir is None):
+    problems.append(f'--stop-bias {a.stop_bias}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
   if problems:
     print('error: ' + '; '.join(problems), file=sys.stderr)
     return 2
@@ -70,7 +74,8 @@ def main(argv: list[str]) -> int:
     if a.baseline in evaluation.TRAINED_BASELINES:
       policy, scfg = evaluation.load_seq2seq(a.run_dir, a.checkpoint, a.preset, a.max_steps)
     elif a.run_dir is not None:
-      policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode)
+      policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode,
+                                            a.stop_bias)
     else:
       policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob, a.expert_noise, a.expert_noise_move)
       scfg = evaluation.sim_config_for(None, a.preset, a.max_steps)

@@ -30,6 +30,7 @@ is the greedy answer token by token, it is taken without any further pass
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -107,6 +108,12 @@ class AgentConfig:
   # from the suffix, as without this. Exact either way; one LLM pass per query when the
   # model answers an action sentence (a trained model nearly always does).
   greedy_tree: bool = True
+  # Candidate mode: added to the stop answer's log-score before the choice (argmax, or the
+  # sampling at a temperature), so e^stop_bias scales the odds of stopping against every
+  # other answer. 0 = the model's own choice. A calibration knob, not NaVid's: an agent that
+  # stops too soon (a false stop at a few % of its queries ends most episodes early) takes a
+  # negative one. The returned `scores` stay the model's.
+  stop_bias: float = 0.0
 
   def __post_init__(self):
     if self.suffix_instruction_len < 0:
@@ -117,6 +124,11 @@ class AgentConfig:
       raise ValueError(f'score must be one of {actions.SCORE_MODES}, got {self.score!r}')
     if self.temperature < 0:
       raise ValueError(f'temperature must be >= 0, got {self.temperature}')
+    if not math.isfinite(self.stop_bias):
+      raise ValueError(f'stop_bias must be finite, got {self.stop_bias}')
+    if self.stop_bias and self.decode != 'candidates':
+      raise ValueError(f"stop_bias={self.stop_bias} needs decode='candidates' (greedy text has no stop score), "
+                       f'got decode={self.decode!r}')
 
 
 class Agent:
@@ -415,10 +427,11 @@ class Agent:
     f32[B,A])."""
     aligned = self._aligned(params, hidden_cand, logits_last)
     scores = actions.score_candidates(aligned, self.cand_ids, self.cand_mask, self.acfg.score, self.cand_sib)
+    biased = scores.at[:, actions.STOP_INDEX].add(self.acfg.stop_bias) if self.acfg.stop_bias else scores
     if self.acfg.temperature > 0:
-      action = jax.random.categorical(key, scores / self.acfg.temperature, axis=-1)
+      action = jax.random.categorical(key, biased / self.acfg.temperature, axis=-1)
     else:
-      action = jnp.argmax(scores, -1)
+      action = jnp.argmax(biased, -1)
     return action.astype(jnp.int32), scores
 
   def _greedy(self, params, cache, slots, logits_last, t, pos_last, need, key):

@@ -133,6 +133,21 @@ def test_candidate_scores_equal_from_scratch(setup):
   assert (flat.Lp, flat.Lt) == (0, ag.Lc) and 0 <= flat.S - flat.ans0 - ag.A * ag.Lc < 8
 
 
+def test_stop_bias_moves_the_choice_not_the_scores(setup):
+  """AgentConfig.stop_bias shifts the stop answer's log-score before the argmax: a large
+  one flips the choice to stop (or, where the model chose stop, away from it); the
+  reported scores stay the model's."""
+  tok, cfg, params, ag, instr, frames, forced = setup
+  st = ag.reset(params, instr[:1])
+  _, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
+  chose_stop = int(info.action[0]) == actions.STOP_INDEX
+  bias = -50.0 if chose_stop else 50.0
+  biased = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, stop_bias=bias))
+  _, _, got = biased.act(params, biased.reset(params, instr[:1]), frames[:1, 0], jax.random.key(0))
+  assert (int(got.action[0]) == actions.STOP_INDEX) != chose_stop
+  np.testing.assert_allclose(got.scores, info.scores, atol=1e-6)
+
+
 def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):
   """AgentConfig.suffix_instruction_len shrinks the padded query suffix (and the cache), not
   what the agent computes; an instruction longer than it is refused before anything runs."""
@@ -234,6 +249,10 @@ def test_bad_input_raises_clear_errors(setup):
     agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=10_000))
   with pytest.raises(ValueError, match='decode'):
     agent_lib.AgentConfig(decode='beam')
+  with pytest.raises(ValueError, match="stop_bias=-1.0 needs decode='candidates'"):
+    agent_lib.AgentConfig(decode='greedy', stop_bias=-1.0)
+  with pytest.raises(ValueError, match='stop_bias must be finite, got nan'):
+    agent_lib.AgentConfig(stop_bias=float('nan'))
 
 
 def test_decode_stops_at_eos_and_skips_the_last_forward():
