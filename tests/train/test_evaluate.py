@@ -274,6 +274,11 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
   # The CLI: the message, exit status 2.
   assert evaluate.main(['--run-dir', str(missing), '--episodes', '1']) == 2
   assert str(missing) in capsys.readouterr().err
+  assert evaluate.main(['--baseline', 'forward', '--stop-bias', '-1', '--episodes', '1']) == 2
+  assert '--stop-bias -1.0: expected 0 unless a NaVid --run-dir' in capsys.readouterr().err
+  # a bias with greedy decoding: the agent config refuses it, named, before anything runs
+  assert evaluate.main(['--run-dir', str(d), '--decode', 'greedy', '--stop-bias', '-1', '--episodes', '1']) == 2
+  assert "stop_bias=-1.0 needs decode='candidates'" in capsys.readouterr().err
 
 
 @pytest.mark.slow
