@@ -209,8 +209,9 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
                max_steps: int | None = None, decode: str = 'candidates',
                stop_bias: float = 0.0) -> tuple[Policy, SimConfig]:
   """(agent Policy, sim config) from a run directory: the checkpoint's params, its saved
-  model config and tokenizer (`stop_bias`: `agent.AgentConfig.stop_bias`). Missing pieces raise FileNotFoundError, unreadable or
-  mismatched ones ValueError, each naming the path and what was expected."""
+  model config and tokenizer (`stop_bias`: `agent.AgentConfig.stop_bias`). Missing pieces
+  raise FileNotFoundError, unreadable or mismatched ones ValueError, each naming the path
+  and what was expected."""
   path = os.path.abspath(os.fspath(run_dir))
   if os.path.exists(os.path.join(path, s2s_lib.RUN_FILE)):
     raise ValueError(f'{path!r} is a seq2seq-rgb run directory ({s2s_lib.RUN_FILE}); evaluate it with '
@@ -221,8 +222,9 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
       lambda: (*train_state.load_run_config(path, step), train_state.load_tokenizer(path, step)),
       f'{where}: saved config or tokenizer', 'the JSON items written by train_state.save')
   scfg = sim_config_for(mcfg, preset, max_steps)
+  acfg = agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias)  # refused before restoring
   params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
-  ag = agent_lib.Agent(mcfg, tok, agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias))
+  ag = agent_lib.Agent(mcfg, tok, acfg)
   src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
   return Policy(f'navid@{step}', 'agent', ag, params, source=dict(src, stop_bias=stop_bias) if stop_bias else src), scfg
 
