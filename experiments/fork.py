@@ -23,33 +23,11 @@ import datetime
 import json
 import os
 import shutil
+import sys
 import tempfile
 
-from experiments import dagger_loop
+from experiments import dagger_loop, evaluation
 from navid_jax import data, train_state
-
-
-def resolve_step(run_dir: str, step: str | int) -> int:
-  """'best' (by SPL among checkpoints saved with metrics), 'latest', or a committed step."""
-  steps = train_state.all_steps(run_dir)
-  if not steps:
-    raise FileNotFoundError(f'no committed checkpoint in {run_dir!r}: train first (python -m experiments.train '
-                            f'--run-dir {run_dir})')
-  if step == 'latest':
-    return steps[-1]
-  if step == 'best':
-    best = train_state.best_step(run_dir)
-    if best is None:
-      raise ValueError(f'no checkpoint in {run_dir!r} was saved with an evaluation (SPL), so none is best; '
-                       f'committed steps: {steps}')
-    return best
-  try:
-    s = int(step)
-  except (TypeError, ValueError):
-    raise ValueError(f"step={step!r}: expected 'best', 'latest' or a committed step, one of {steps}") from None
-  if s not in steps:
-    raise ValueError(f'step={s} is not a committed checkpoint of {run_dir!r}; committed steps: {steps}')
-  return s
 
 
 def _link_or_copy(src: str, dst: str) -> None:
@@ -62,15 +40,12 @@ def _link_or_copy(src: str, dst: str) -> None:
 def fork(src: str | os.PathLike, dst: str | os.PathLike, step: str | int = 'best') -> dict:
   """Make `dst` the run `src` at checkpoint `step`; returns what fork.json records."""
   src, dst = os.path.abspath(os.fspath(src)), os.path.abspath(os.fspath(dst))
-  if not os.path.isdir(src):
-    raise FileNotFoundError(f'--from {src!r} is not a run directory')
   if dst == src or dst.startswith(src + os.sep):
     raise ValueError(f'--to {dst!r} must lie outside --from {src!r}')
   if os.path.exists(dst) and (not os.path.isdir(dst) or os.listdir(dst)):
     raise FileExistsError(f'--to {dst!r} exists and is not an empty directory; choose a new one')
-  s = resolve_step(src, step)
-  ckpt_src = train_state._ckpt_dir(src)
-  step_dir = os.path.join(ckpt_src, str(s))
+  s = evaluation.resolve_step(src, step)  # 'best' | 'latest' | a committed step, or a named error
+  step_dir = os.path.join(src, train_state.CKPT_SUBDIR, str(s))
   if not os.path.isdir(step_dir):
     raise FileNotFoundError(f'checkpoint {s} of {src!r} has no directory {step_dir!r}')
   rounds = [r for r in dagger_loop.load_progress(src) if r['train_steps'] <= s]
@@ -83,9 +58,7 @@ def fork(src: str | os.PathLike, dst: str | os.PathLike, step: str | int = 'best
     for name in ('tokenizer.json',):
       if os.path.exists(os.path.join(src, name)):
         shutil.copy2(os.path.join(src, name), os.path.join(tmp, name))
-    ckpt_dst = train_state._ckpt_dir(tmp)
-    os.makedirs(ckpt_dst)
-    shutil.copytree(step_dir, os.path.join(ckpt_dst, str(s)))
+    shutil.copytree(step_dir, os.path.join(tmp, train_state.CKPT_SUBDIR, str(s)))
     shards = []
     index_path = os.path.join(src, 'data', 'index.json')
     if os.path.exists(index_path):
@@ -123,17 +96,22 @@ def fork(src: str | os.PathLike, dst: str | os.PathLike, step: str | int = 'best
   return rec
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog='python -m experiments.fork', description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--from', dest='src', required=True, help='the run directory to fork')
   p.add_argument('--to', dest='dst', required=True, help='the new run directory (absent or empty)')
   p.add_argument('--step', default='best', help="'best' (by SPL, the default), 'latest' or a committed step")
   a = p.parse_args(argv)
-  rec = fork(a.src, a.dst, a.step)
+  try:
+    rec = fork(a.src, a.dst, a.step)
+  except (FileNotFoundError, FileExistsError, ValueError) as e:  # the user's paths and step, named
+    print(f'error: {e}', file=sys.stderr)
+    return 2
   print(f"forked {rec['source']} at step {rec['step']} into {os.path.abspath(a.dst)}: {rec['shards']} data shards "
         f"({rec['trajectories']} trajectories), DAgger rounds kept {rec['dagger_rounds'] or 'none'}")
+  return 0
 
 
 if __name__ == '__main__':
-  main()
+  sys.exit(main())

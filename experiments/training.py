@@ -31,7 +31,6 @@ from sim.config import SimConfig, get_sim_config
 
 
 BRANCH_DRAWS = ('subset', 'window')
-STOP_INDEX = actions.STOP_INDEX   # stop's action label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,7 +271,7 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   labels = [int(traj['action'][t]) for t in qs]
   if any(not 0 <= a < len(answers) for a in labels):
     raise ValueError(f'stored action labels {labels} outside 0..{len(answers) - 1}')
-  return ins, [(int(t), prompt, *answers[a], rc.stop_weight if a == STOP_INDEX else 1.0) for t, a in zip(qs, labels)]
+  return ins, [(int(t), prompt, *answers[a], rc.stop_weight if a == actions.STOP_INDEX else 1.0) for t, a in zip(qs, labels)]
 
 
 def answer_table(tok, acfg, decision_weight: float = 1.0) -> list[tuple[list[int], list[float]]]:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import training
-from navid_jax import sequence
+from navid_jax import actions, sequence
 
 _spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
 helpers = importlib.util.module_from_spec(_spec)
@@ -24,7 +24,7 @@ def _traj(n_q=N_Q, frames_per_query=2):
   query = np.zeros(length, bool)
   query[::frames_per_query] = True
   action = np.full(length, 1, np.int32)       # label 1: forward 25 cm
-  action[np.nonzero(query)[0][-1]] = training.STOP_INDEX
+  action[np.nonzero(query)[0][-1]] = actions.STOP_INDEX
   return dict(instruction=helpers.TEXTS[0], length=length, query=query, action=action,
               frames=np.zeros((length, 32, 32, 3), np.uint8), primitives=np.ones(length, np.int32))
 

@@ -216,7 +216,7 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
   assert ds.num_samples == n
 
 
-def test_fork_at_an_earlier_checkpoint_continues_as_the_run_did(tmp_path, runs):
+def test_fork_at_an_earlier_checkpoint_continues_as_the_run_did(tmp_path, runs, capsys):
   _, b, *_ = runs
   assert train_state.all_steps(b) == [2, 4]
   rec = fork_entry.fork(b, tmp_path / 'fork', step=2)
@@ -233,9 +233,9 @@ def test_fork_at_an_earlier_checkpoint_continues_as_the_run_did(tmp_path, runs):
   np.testing.assert_allclose([_losses(f)[k] for k in (3, 4)], [_losses(b)[k] for k in (3, 4)], rtol=1e-5)
   assert train_state.all_steps(b) == [2, 4]
   # bad requests, named; nothing is written
-  with pytest.raises(ValueError, match=r'step=3 is not a committed checkpoint.*\[2, 4\]'):
+  with pytest.raises(FileNotFoundError, match=r'no committed checkpoint at step 3 .*have steps \[2, 4\]'):
     fork_entry.fork(b, tmp_path / 'x', step=3)
-  with pytest.raises(ValueError, match="step='first'"):
+  with pytest.raises(ValueError, match="checkpoint 'first' invalid"):
     fork_entry.fork(b, tmp_path / 'x', step='first')
   with pytest.raises(FileExistsError, match='fork'):
     fork_entry.fork(b, f, step=2)
@@ -243,6 +243,9 @@ def test_fork_at_an_earlier_checkpoint_continues_as_the_run_did(tmp_path, runs):
   with pytest.raises(FileNotFoundError, match='no committed checkpoint'):
     fork_entry.fork(tmp_path / 'untrained', tmp_path / 'x')
   assert not os.path.exists(tmp_path / 'x') and not [n for n in os.listdir(tmp_path) if '.fork-' in n]
+  # the CLI: the message and exit status 2
+  assert fork_entry.main(['--from', str(b), '--to', str(tmp_path / 'x'), '--step', '3']) == 2
+  assert 'have steps [2, 4]' in capsys.readouterr().err
 
 
 def test_fork_before_a_dagger_round_leaves_its_data_out(tmp_path, runs):
