@@ -42,6 +42,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--decode', default='candidates', choices=('candidates', 'greedy'))
   p.add_argument('--stop-bias', type=float, default=0.0,
                  help="agent, candidate decoding: added to the stop answer's log-score (negative: stops less)")
+  p.add_argument('--temperature', type=float, default=0.0,
+                 help='agent: 0 takes the best-scored answer (argmax); > 0 samples candidates (or tokens) '
+                      'from the softmax of the scores over the temperature, with --seed')
   p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
   p.add_argument('--expert-noise', type=float, default=0.0,
                  help='expert baseline: chance per step that a random move replaces its primitive')
@@ -67,6 +70,8 @@ def main(argv: list[str]) -> int:
     problems.append(f'--summaries {a.summaries}: expected 0, or N >= 1 with a NaVid --run-dir and no --baseline')
   if a.stop_bias and (a.baseline is not None or a.run_dir is None):
     problems.append(f'--stop-bias {a.stop_bias}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
+  if a.temperature and (a.baseline is not None or a.run_dir is None):
+    problems.append(f'--temperature {a.temperature}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
   if problems:
     print('error: ' + '; '.join(problems), file=sys.stderr)
     return 2
@@ -75,7 +80,7 @@ def main(argv: list[str]) -> int:
       policy, scfg = evaluation.load_seq2seq(a.run_dir, a.checkpoint, a.preset, a.max_steps)
     elif a.run_dir is not None:
       policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode,
-                                            a.stop_bias)
+                                            a.stop_bias, a.temperature)
     else:
       policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob, a.expert_noise, a.expert_noise_move)
       scfg = evaluation.sim_config_for(None, a.preset, a.max_steps)

@@ -207,9 +207,9 @@ def _restore_params(path: str, step: int, template, where: str):
 
 def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
                max_steps: int | None = None, decode: str = 'candidates',
-               stop_bias: float = 0.0) -> tuple[Policy, SimConfig]:
+               stop_bias: float = 0.0, temperature: float = 0.0) -> tuple[Policy, SimConfig]:
   """(agent Policy, sim config) from a run directory: the checkpoint's params, its saved
-  model config and tokenizer (`stop_bias`: `agent.AgentConfig.stop_bias`). Missing pieces
+  model config and tokenizer (`stop_bias`, `temperature`: `agent.AgentConfig`'s). Missing pieces
   raise FileNotFoundError, unreadable or mismatched ones ValueError, each naming the path
   and what was expected."""
   path = os.path.abspath(os.fspath(run_dir))
@@ -222,11 +222,13 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
       lambda: (*train_state.load_run_config(path, step), train_state.load_tokenizer(path, step)),
       f'{where}: saved config or tokenizer', 'the JSON items written by train_state.save')
   scfg = sim_config_for(mcfg, preset, max_steps)
-  acfg = agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias)  # refused before restoring
+  acfg = agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias,
+                               temperature=temperature)  # refused before restoring
   params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
   ag = agent_lib.Agent(mcfg, tok, acfg)
   src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
-  return Policy(f'navid@{step}', 'agent', ag, params, source=dict(src, stop_bias=stop_bias) if stop_bias else src), scfg
+  src.update({k: v for k, v in (('stop_bias', stop_bias), ('temperature', temperature)) if v})
+  return Policy(f'navid@{step}', 'agent', ag, params, source=src), scfg
 
 
 def seq2seq_policy(cfg: s2s_lib.Seq2SeqConfig, tok, params, source: dict | None = None) -> Policy:

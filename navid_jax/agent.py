@@ -122,8 +122,8 @@ class AgentConfig:
       raise ValueError(f"decode must be 'candidates' or 'greedy', got {self.decode!r}")
     if self.score not in actions.SCORE_MODES:
       raise ValueError(f'score must be one of {actions.SCORE_MODES}, got {self.score!r}')
-    if self.temperature < 0:
-      raise ValueError(f'temperature must be >= 0, got {self.temperature}')
+    if not (math.isfinite(self.temperature) and self.temperature >= 0):
+      raise ValueError(f'temperature must be a finite number >= 0, got {self.temperature}')
     if not math.isfinite(self.stop_bias):
       raise ValueError(f'stop_bias must be finite, got {self.stop_bias}')
     if self.stop_bias and self.decode != 'candidates':

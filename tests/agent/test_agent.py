@@ -253,6 +253,9 @@ def test_bad_input_raises_clear_errors(setup):
     agent_lib.AgentConfig(decode='greedy', stop_bias=-1.0)
   with pytest.raises(ValueError, match='stop_bias must be finite, got nan'):
     agent_lib.AgentConfig(stop_bias=float('nan'))
+  for bad in (-0.5, float('nan'), float('inf')):
+    with pytest.raises(ValueError, match=f'temperature must be a finite number >= 0, got {bad}'):
+      agent_lib.AgentConfig(temperature=bad)
 
 
 def test_decode_stops_at_eos_and_skips_the_last_forward():

@@ -279,6 +279,14 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
   # a bias with greedy decoding: the agent config refuses it, named, before anything runs
   assert evaluate.main(['--run-dir', str(d), '--decode', 'greedy', '--stop-bias', '-1', '--episodes', '1']) == 2
   assert "stop_bias=-1.0 needs decode='candidates'" in capsys.readouterr().err
+  # sampling: only for a NaVid run, and a temperature the agent config takes
+  assert evaluate.main(['--baseline', 'forward', '--temperature', '1', '--episodes', '1']) == 2
+  assert '--temperature 1.0: expected 0 unless a NaVid --run-dir' in capsys.readouterr().err
+  assert evaluate.main(['--run-dir', str(d), '--temperature', '-1', '--episodes', '1']) == 2
+  assert 'temperature must be a finite number >= 0, got -1.0' in capsys.readouterr().err
+  policy, _ = evaluation.load_agent(d, 'latest', temperature=0.5)
+  assert policy.agent.acfg.temperature == 0.5 and policy.source['temperature'] == 0.5
+  assert 'temperature' not in evaluation.load_agent(d, 'latest')[0].source
 
 
 @pytest.mark.slow
