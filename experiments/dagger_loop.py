@@ -31,7 +31,9 @@ class DaggerConfig:
   rounds: int = 2
   episodes_per_round: int = 16
   beta: float = 0.75            # expert probability in round 1
-  beta_decay: float = 0.5       # beta_r = beta * beta_decay^(r-1)
+  beta_decay: float = 0.75      # beta_r = beta * beta_decay^(r-1): 0.75^r, VLN-CE's p^i (IL.DAGGER.p
+                                # 0.75). At 0.5 (the default until 2026-12-22) the `tiny` agent
+                                # collapsed into turning in place by round 7 (experiments/RESULTS.md)
   steps_per_round: int = 50     # training steps added per round
 
   def __post_init__(self):
