@@ -232,7 +232,10 @@ def test_load_agent(run_dir):
   assert scfg.max_steps == T and policy.agent.acfg.max_steps == T
   for a, b in zip(jax.tree.leaves(policy.params), jax.tree.leaves(state.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert evaluation.load_agent(d, 'latest', max_steps=T)[0].source['step'] == 0
+  assert 'temperature' not in policy.source and 'stop_bias' not in policy.source  # the defaults
+  sampled = evaluation.load_agent(d, 'latest', max_steps=T, temperature=0.5)[0]
+  assert sampled.source['step'] == 0 and sampled.source['temperature'] == 0.5
+  assert sampled.agent.acfg.temperature == 0.5
 
 
 def test_bad_run_dirs(run_dir, tmp_path, capsys):
@@ -284,9 +287,6 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
   assert '--temperature 1.0: expected 0 unless a NaVid --run-dir' in capsys.readouterr().err
   assert evaluate.main(['--run-dir', str(d), '--temperature', '-1', '--episodes', '1']) == 2
   assert 'temperature must be a finite number >= 0, got -1.0' in capsys.readouterr().err
-  policy, _ = evaluation.load_agent(d, 'latest', temperature=0.5)
-  assert policy.agent.acfg.temperature == 0.5 and policy.source['temperature'] == 0.5
-  assert 'temperature' not in evaluation.load_agent(d, 'latest')[0].source
 
 
 @pytest.mark.slow
