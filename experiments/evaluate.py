@@ -68,10 +68,9 @@ def main(argv: list[str]) -> int:
     problems.append(f'--baseline {a.baseline} takes no --run-dir (got {a.run_dir!r})')
   if a.summaries < 0 or (a.summaries and a.baseline is not None):
     problems.append(f'--summaries {a.summaries}: expected 0, or N >= 1 with a NaVid --run-dir and no --baseline')
-  if a.stop_bias and (a.baseline is not None or a.run_dir is None):
-    problems.append(f'--stop-bias {a.stop_bias}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
-  if a.temperature and (a.baseline is not None or a.run_dir is None):
-    problems.append(f'--temperature {a.temperature}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
+  for flag, value in (('--stop-bias', a.stop_bias), ('--temperature', a.temperature)):  # agent-only knobs
+    if value and (a.baseline is not None or a.run_dir is None):
+      problems.append(f'{flag} {value}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
   if problems:
     print('error: ' + '; '.join(problems), file=sys.stderr)
     return 2
