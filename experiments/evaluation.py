@@ -86,9 +86,39 @@ class Policy:
   source: dict = dataclasses.field(default_factory=dict)
   expert_noise: float = 0.0
   expert_noise_move: str = 'random'
+  instruction: str = 'own'   # what a trained policy reads (`INSTRUCTIONS`, `with_instruction`)
 
 
 NOISE_MOVES = ('random', 'forward')
+# The instruction a trained policy reads in an episode: its own; the next episode's of the
+# same batch (another route, usually another house); or none (an empty text). The last two
+# are the unimodal ablations of VLN (Thomason et al., NAACL 2019): a policy that scores the
+# same without its instruction does not follow it.
+INSTRUCTIONS = ('own', 'other', 'none')
+
+
+def with_instruction(policy: Policy, mode: str) -> Policy:
+  """`policy` reading `mode`'s instruction (`INSTRUCTIONS`); only trained policies read one."""
+  if mode not in INSTRUCTIONS:
+    raise ValueError(f'instruction mode {mode!r} unknown; expected one of {INSTRUCTIONS}')
+  if mode == 'own':
+    return policy
+  if policy.kind not in ('agent', 'seq2seq'):
+    raise ValueError(f'instruction mode {mode!r} applies to a trained policy (a NaVid run or seq2seq-rgb), '
+                     f'not the {policy.kind!r} baseline, which reads no instruction')
+  return dataclasses.replace(policy, name=f'{policy.name}-instr-{mode}', instruction=mode,
+                             source=dict(policy.source, instruction=mode))
+
+
+def read_texts(policy: Policy, texts: list[str]) -> list[str]:
+  """The instructions the policy reads in a batch of episodes with `texts` (`INSTRUCTIONS`)."""
+  if policy.instruction == 'own':
+    return list(texts)
+  if policy.instruction == 'none':
+    return [''] * len(texts)
+  if len(texts) < 2:
+    raise ValueError(f"instruction mode 'other' needs batches of at least 2 episodes, got {len(texts)}")
+  return list(texts[1:]) + [texts[0]]
 
 
 def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.0,
@@ -347,12 +377,12 @@ def rollout(policy: Policy, w: pipeline.Worlds, scfg: SimConfig, key: jax.Array,
   valid/queried/invalid bool[B,T], actions i32[B,T] (agent's action index at queries, -1
   else), frames uint8[n_rec,T,H,W,3] (the first n_rec worlds), metrics {radius: {name: [B]}},
   track f32[B,T+1,2], track_len/steps i32[B], stopped/error bool[B], path_length f32[B]."""
-  ast = None
+  ast, texts = None, read_texts(policy, w.texts)
   if policy.kind == 'agent':
     ag = policy.agent
-    ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in w.texts])
+    ast = ag.reset(policy.params, [ag.tok.encode_instruction(t, ag.cfg.max_instruction_len) for t in texts])
   elif policy.kind == 'seq2seq':
-    ast = policy.agent.reset(policy.params, policy.agent.encode(w.texts))
+    ast = policy.agent.reset(policy.params, policy.agent.encode(texts))
   fn = _rollout_fn(scfg, policy.kind, policy.agent, float(policy.stop_prob), int(n_rec),
                    float(policy.expert_noise), policy.expert_noise_move)
   args = (policy.params, w.scenes, w.episodes, ast, key, keys_B)
@@ -417,6 +447,7 @@ def _record(policy: Policy, split: str, index: int, w: pipeline.Worlds, out: dic
   n, valid, labels = int(out['track_len'][b]), out['valid'][b], step_labels(policy, out, b)
   return dict(
       split=split, index=int(index), episode_id=f'{split}:{index}', instruction=w.texts[b],
+      **({} if policy.instruction == 'own' else {'instruction_read': read_texts(policy, w.texts)[b]}),
       metrics={r: {k: (bool(v[b]) if k == 'valid' else float(v[b])) for k, v in m.items()}
                for r, m in out['metrics'].items()},
       path_length=float(out['path_length'][b]), steps=int(out['steps'][b]),

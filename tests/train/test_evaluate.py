@@ -108,6 +108,23 @@ def test_query_repeats_count_answers_that_copy_the_last_primitive():
   assert evaluation._repeats(out, 0) == dict(repeat_queries=3, query_repeats=2)
 
 
+def test_instruction_ablation_texts():
+  agent = evaluation.Policy('navid@0', 'agent')
+  assert evaluation.with_instruction(agent, 'own') is agent
+  none = evaluation.with_instruction(agent, 'none')
+  assert evaluation.read_texts(none, ['a', 'b']) == ['', ''] and none.source == {'instruction': 'none'}
+  other = evaluation.with_instruction(agent, 'other')
+  assert evaluation.read_texts(other, ['a', 'b', 'c']) == ['b', 'c', 'a']
+  assert evaluation.read_texts(agent, ['a']) == ['a']
+  with pytest.raises(ValueError, match="'other' needs batches of at least 2 episodes, got 1"):
+    evaluation.read_texts(other, ['a'])
+  with pytest.raises(ValueError, match="instruction mode 'mine' unknown"):
+    evaluation.with_instruction(agent, 'mine')
+  with pytest.raises(ValueError, match="not the 'forward' baseline, which reads no instruction"):
+    evaluation.with_instruction(evaluation.baseline_policy('forward'), 'none')
+  assert evaluate.main(['--baseline', 'forward', '--instruction', 'none', '--episodes', '1']) == 2
+
+
 def test_sr_by_length_bins():
   """Bins are [lo, hi) on the start -> goal geodesic; each carries its SR and Wilson interval."""
   rec = lambda g, ok, err=False: dict(error=err, geodesic=g, metrics={'1.0': {'success': float(ok)}})
@@ -305,3 +322,12 @@ def test_agent_rollout(run_dir, tmp_path):
   assert res['splits']['val_seen']['one_pass_share'] == 1.0  # candidate scoring
   assert res['source']['step'] == 0 and res['kind'] == 'agent'
   assert (tmp_path / 'media' / 'val_seen_00000.gif').exists() and (tmp_path / 'report.html').exists()
+  # the ablation: each episode reads the next one's instruction (the same compiled rollout)
+  other = evaluation.with_instruction(policy, 'other')
+  res = evaluation.run_evaluation(other, scfg, str(tmp_path / 'other'), ['val_seen'], episodes=2, videos=0,
+                                  log=lambda s: None)
+  recs2 = [json.loads(l) for l in open(tmp_path / 'other' / 'episodes.jsonl')]
+  assert [r['instruction'] for r in recs2] == [r['instruction'] for r in recs]
+  assert recs[0]['instruction'] != recs[1]['instruction']
+  assert [r['instruction_read'] for r in recs2] == [recs[1]['instruction'], recs[0]['instruction']]
+  assert res['source']['instruction'] == 'other' and res['policy'] == 'navid@0-instr-other'
