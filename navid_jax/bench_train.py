@@ -229,9 +229,9 @@ def matmul_rate(n: int, dtype: Any, iters: int = 10, warmup: int = 2) -> dict[st
 
 def attention_plan(cfg: NaVidConfig, meta: sequence.TokenMeta, frames: int) -> Row:
   """How the forward computes this batch's attention (`model.packed_attention_plan`):
-  dense or blocked, the block and K, whether the blocks hold every allowed pair (else the
-  dense fallback runs), and `computed_density`, the fraction of the dense [T, T] pairs
-  the kernels compute."""
+  dense, blocked (the gather) or pallas (the kernels), the block and K, whether the blocks
+  hold every allowed pair (else the dense fallback runs), and `computed_density`, the
+  fraction of the dense [T, T] pairs the kernels compute."""
   t = int(np.asarray(meta.ids).shape[-1])
   plan = model.packed_attention_plan(cfg, t, frames)
   if plan is None:
@@ -240,7 +240,8 @@ def attention_plan(cfg: NaVidConfig, meta: sequence.TokenMeta, frames: int) -> R
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
   ok = bool(layers.block_mask(mask, block, kb).ok)
   dens = math.ceil(t / block) * block * kb * block / t ** 2 if ok else 1.0
-  return dict(attention='blocked' if ok else 'blocked (dense fallback)', attn_block=block,
+  name = 'pallas' if layers.packed_kernel(cfg.packed_attention) == 'pallas' else 'blocked'
+  return dict(attention=name if ok else f'{name} (dense fallback)', attn_block=block,
               attn_key_blocks=kb, computed_density=dens)
 
 
@@ -425,17 +426,18 @@ def summarize(rows: list[Row]) -> dict[str, Any]:
   return out
 
 
-ATTENTION_VARIANTS = ('dense', 'blocked')
+ATTENTION_VARIANTS = ('dense', 'blocked', 'pallas')
 
 
 def parse_variants(text: str) -> list[str]:
-  """--attention: comma-separated 'dense', 'blocked' or 'blocked:BLOCK' ('' = as the
-  config says); raises ValueError naming a bad one."""
+  """--attention: comma-separated 'dense', 'blocked', 'blocked:BLOCK', 'pallas' or
+  'pallas:BLOCK' ('' = as the config says); raises ValueError naming a bad one."""
   out = [v.strip() for v in text.split(',') if v.strip()]
   for v in out:
     kind, _, block = v.partition(':')
-    if kind not in ATTENTION_VARIANTS or (block and kind != 'blocked'):
-      raise ValueError(f"--attention variant {v!r}: expected 'dense', 'blocked' or 'blocked:BLOCK'")
+    if kind not in ATTENTION_VARIANTS or (block and kind == 'dense'):
+      raise ValueError(f"--attention variant {v!r}: expected 'dense', 'blocked', 'blocked:BLOCK', "
+                       f"'pallas' or 'pallas:BLOCK'")
     if block:
       check_packed_block(block)
   return out or ['']
@@ -500,8 +502,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--peak-n', type=int, default=8192 if on_gpu else 512, help='matmul size for the peak rate')
   ap.add_argument('--attention', default='',
                   help="packed attention variants, comma-separated: 'dense', 'blocked', 'blocked:BLOCK' "
-                       "(one packed row each, in one process; the per-sample pass runs with the first; "
-                       "default: as the config says, --set packed_attention=... packed_block=...)")
+                       "(block-sparse by a gather), 'pallas', 'pallas:BLOCK' (block-sparse by the "
+                       "Pallas kernels; on a GPU BLOCK 16, 32, 64 or 128) (one packed row each, in one "
+                       "process; the per-sample pass runs with the first; default: as the config says, "
+                       "--set packed_attention=... packed_block=...)")
   ap.add_argument('--seed', type=int, default=0)
   ap.add_argument('--out', default='bench_train.json')
   args = ap.parse_args(argv)

@@ -122,7 +122,7 @@ class ActionConfig:
       raise ValueError(f'max_primitives must be >= 1, got {self.max_primitives}')
 
 
-PACKED_ATTENTION = ('auto', 'dense', 'blocked')
+PACKED_ATTENTION = ('auto', 'dense', 'blocked', 'pallas')
 
 
 def check_packed_block(block: Any) -> int:
@@ -160,9 +160,12 @@ class NaVidConfig:
   remat: bool = False            # rematerialise LLM blocks in training
   # Attention of the packed training forward (`model.packed_attention_plan`): 'auto' (blocked
   # on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's flash
-  # kernel beat blocked:128 by 1.21x on `small`, H200, experiments/BENCHMARKS.md), 'dense' or 'blocked' (block-sparse, exact: `layers.block_mask`), with query
-  # and key blocks of packed_block tokens (a multiple of 8, at least 8). Static config, so a
-  # jitted step is traced once per value.
+  # kernel beat blocked:128 by 1.21x on `small`, H200, experiments/BENCHMARKS.md), 'dense',
+  # 'blocked' (block-sparse, exact: `layers.block_mask`, each query block's key blocks
+  # gathered) or 'pallas' (the same blocks by `flash_sparse`'s Pallas kernels, which read the
+  # block lists themselves; on a GPU packed_block must be 16, 32, 64 or 128; not yet timed
+  # there, so 'auto' does not pick it), with query and key blocks of packed_block tokens (a
+  # multiple of 8, at least 8). Static config, so a jitted step is traced once per value.
   packed_attention: str = 'auto'
   packed_block: int = 32
 

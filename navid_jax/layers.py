@@ -23,13 +23,19 @@ Block-sparse attention (`block_mask`, then `attention` with the `BlockMask`): a 
 training sequence lets each branch token see the prefix, its history window and its own
 branch, about a tenth of the T x T pairs. `block_mask` finds, for every block of query
 rows, the key blocks holding any allowed pair (at most K of them, K static), and
-`attention` computes each query block over only those keys, with the same function as
-above. Exact: where some query block needs more than K key blocks, `BlockMask.ok` is False
-and the dense path runs instead (`lax.cond`). Whether the packed forward uses it is the
-config's `packed_attention` (`auto`, the default: blocked on CPU, where XLA's dense path
-computes every pair; dense on GPU, where cuDNN's flash kernel runs; or `dense`, `blocked`)
-with blocks of `packed_block` tokens (default 32): static fields, so `--set
-model.packed_attention=blocked model.packed_block=64` picks them and each value is its own
+`attention` computes each query block over only those keys, in one of two ways, picked by
+the BlockMask's type (static, so it passes through jit): `BlockMask` (`kernel='gather'`)
+gathers each query block's K key blocks and runs the same function as above on them;
+`PallasBlockMask` (`kernel='pallas'`) runs `flash_sparse.sparse_flash_attention`, Pallas
+flash kernels (forward and backward) that read the block lists themselves, with no gather
+(interpret mode off GPU, Triton on GPU). Exact: where some query block needs more than K
+key blocks, `BlockMask.ok` is False and the dense path runs instead (`lax.cond`). Whether
+the packed forward uses it is the config's `packed_attention` (`auto`, the default:
+blocked on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's
+flash kernel beat the gather by 1.21x on an H200; or `dense`, `blocked` (the gather),
+`pallas` (the kernels; not yet timed on a GPU)) with blocks of `packed_block` tokens
+(default 32; the Triton kernels take 16, 32, 64 or 128): static fields, so `--set
+model.packed_attention=pallas model.packed_block=64` picks them and each value is its own
 traced program.
 """
 from __future__ import annotations
@@ -60,6 +66,15 @@ class BlockMask(NamedTuple):
   ok: jax.Array      # bool []: every allowed pair lies in its query block's K key blocks
 
 
+class PallasBlockMask(BlockMask):
+  """A `BlockMask` that `attention` computes with the Pallas kernels
+  (`flash_sparse.sparse_flash_attention`) in place of the gather: the same fields."""
+  __slots__ = ()
+
+
+BLOCK_KERNELS = ('gather', 'pallas')
+
+
 def packed_blocked(choice: str) -> bool:
   """Whether a packed forward with `packed_attention=choice` runs block-sparse ('auto':
   on CPU only)."""
@@ -67,14 +82,23 @@ def packed_blocked(choice: str) -> bool:
     raise ValueError(f'packed_attention={choice!r} unknown; expected one of {PACKED_ATTENTION}')
   if choice == 'auto':
     return jax.default_backend() == 'cpu'
-  return choice == 'blocked'
+  return choice in ('blocked', 'pallas')
 
 
-def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None) -> BlockMask:
+def packed_kernel(choice: str) -> str:
+  """`block_mask`'s kernel for a block-sparse packed forward with `packed_attention=choice`."""
+  return 'pallas' if choice == 'pallas' else 'gather'
+
+
+def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None,
+               kernel: str = 'gather') -> BlockMask:
   """The block-sparse form of a bool mask [B,T,S] (or [T,S]): blocks of `block` query rows
-  and key columns; each query block keeps at most `max_blocks` key blocks (all by default)."""
+  and key columns; each query block keeps at most `max_blocks` key blocks (all by default).
+  kernel 'gather' returns a `BlockMask`, 'pallas' a `PallasBlockMask` (see the module doc)."""
   if block < 1:
     raise ValueError(f'block must be >= 1, got {block}')
+  if kernel not in BLOCK_KERNELS:
+    raise ValueError(f'block_mask kernel={kernel!r} unknown; expected one of {BLOCK_KERNELS}')
   dense = (mask_BTS[None] if mask_BTS.ndim == 2 else mask_BTS).astype(bool)
   b, t, s = dense.shape
   nq, nk = math.ceil(t / block), math.ceil(s / block)
@@ -87,7 +111,8 @@ def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = No
   kept = jnp.take_along_axis(need, idx, axis=-1)                     # [B,nq,K]
   sub = jax.vmap(jax.vmap(lambda mq, i: mq[:, i]))(m5, idx)          # [B,nq,block,K,block]
   sub = sub & kept[:, :, None, :, None]
-  return BlockMask(dense, idx, sub.reshape(b, nq, block, kb * block), ok)
+  kind = PallasBlockMask if kernel == 'pallas' else BlockMask
+  return kind(dense, idx, sub.reshape(b, nq, block, kb * block), ok)
 
 
 def _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm: BlockMask, scale):
@@ -161,15 +186,20 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
   q [B,T,N,H], k/v [B,S,K,H] with N a multiple of K (GQA; K == N is plain MHA),
   mask bool [B,T,S] or [T,S] (True = may attend) or None. Returns [B,T,N,H] in q's dtype.
   A row whose mask is all False returns zeros (not NaN). mask may be a `BlockMask`
-  (`block_mask`): the same result, computed over the allowed blocks only.
+  (`block_mask`): the same result, computed over the allowed blocks only (a
+  `PallasBlockMask`: by the Pallas kernels).
   """
   if isinstance(mask_BTS, BlockMask):
     bm = mask_BTS
     if bm.dense.shape[1:] != (q_BTNH.shape[1], k_BSKH.shape[1]):
       raise ValueError(f'BlockMask of a [{bm.dense.shape[1]},{bm.dense.shape[2]}] mask used for '
                        f'T={q_BTNH.shape[1]} queries and S={k_BSKH.shape[1]} keys')
-    return jax.lax.cond(bm.ok, lambda: _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm, scale),
-                        lambda: attention(q_BTNH, k_BSKH, v_BSKH, bm.dense, scale))
+    if isinstance(bm, PallasBlockMask):
+      from navid_jax import flash_sparse  # imports this module
+      blocked = lambda: flash_sparse.sparse_flash_attention(q_BTNH, k_BSKH, v_BSKH, bm, scale)
+    else:
+      blocked = lambda: _attention_blocked(q_BTNH, k_BSKH, v_BSKH, bm, scale)
+    return jax.lax.cond(bm.ok, blocked, lambda: attention(q_BTNH, k_BSKH, v_BSKH, bm.dense, scale))
   b, t, n, h = q_BTNH.shape
   k = k_BSKH.shape[2]
   if n % k:

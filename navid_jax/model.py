@@ -155,8 +155,8 @@ def packed_key_blocks(cfg: NaVidConfig, block: int, frames: int | None = None) -
 
 def packed_attention_plan(cfg: NaVidConfig, seq_len: int, frames: int | None) -> tuple[int, int] | None:
   """(block, K) where the packed forward computes its attention block-sparse
-  (cfg.packed_attention, cfg.packed_block), None where it runs dense: switched off, or K
-  blocks would cover the whole sequence (nothing to skip)."""
+  (cfg.packed_attention, cfg.packed_block; which kernel: `layers.packed_kernel`), None where
+  it runs dense: switched off, or K blocks would cover the whole sequence (nothing to skip)."""
   if not layers.packed_blocked(cfg.packed_attention):
     return None
   block = cfg.packed_block
@@ -171,7 +171,7 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
   plan = packed_attention_plan(cfg, mask.shape[-1], None if hist_BFND is None else hist_BFND.shape[1])
   if plan is not None:
-    mask = layers.block_mask(mask, *plan)
+    mask = layers.block_mask(mask, *plan, kernel=layers.packed_kernel(cfg.packed_attention))
   logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
                                   dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
   return logits, hidden
