@@ -223,10 +223,13 @@ def test_per_sample_oom_halves_rows(stub_step, monkeypatch, tmp_path):
 
 @pytest.mark.slow
 def test_real_train_step_end_to_end(tmp_path):
-  """The real jitted AdamW step (minutes on a loaded 2-core CPU: two compiles)."""
+  """The real jitted AdamW step of the packed pass (a minute on a loaded 2-core CPU: one
+  compile). The per-sample pass runs the same step function on other shapes; its rows and
+  the speed-up arithmetic are covered with the stubbed step above."""
   res = bench_train.main(SMALL + ['--buckets', '1', '--set', 'llm.depth=1', '--set', 'vision.depth=1',
-                                  '--out', str(tmp_path / 'bt.json')])
+                                  '--no-per-sample', '--out', str(tmp_path / 'bt.json')])
   rows = res['rows']
   assert not [r.get('error') for r in rows if 'error' in r]
-  assert all(np.isfinite(r['loss']) for r in rows if 'loss' in r)
-  assert res['summary']['tiny']['speedup'] > 0
+  packed = [r for r in rows if r['mode'] == 'packed' and 'loss' in r]
+  assert packed and all(np.isfinite(r['loss']) and r['samples_per_s'] > 0 for r in packed)
+  assert res['summary']['tiny']['speedup'] is None   # no per-sample pass to compare with
