@@ -3,7 +3,7 @@
 | --baseline seq2seq-rgb --run-dir DIR [--checkpoint ...]) [--preset tiny]
 [--splits val_seen val_unseen val_unseen_rxr objectnav] [--episodes N] [--seed S] [--out DIR]
 [--videos K] [--max-steps T] [--batch-size B] [--decode candidates|greedy] [--stop-bias B]
-[--temperature T] [--instruction own|other|none]`.
+[--temperature T] [--instruction own|other]`.
 
 Runs N episodes per split batched on the device (step cap and forced stop at the sim
 config's max_steps), reports TL, NE, OS, SR, SPL, nDTW, SDTW at success radii 1 m and 3 m,
@@ -13,9 +13,9 @@ and report.html under --out. seq2seq-rgb is the RGB-Seq2Seq baseline of a run di
 written by `python -m experiments.train_seq2seq`. --summaries N (NaVid runs): for episodes
 0..N-1 of each route split, the instruction the model writes for the expert's trajectory
 beside the reference, with corpus BLEU-4 and the share of the route's landmarks it names.
---instruction other|none (a NaVid run or seq2seq-rgb) runs the unimodal ablations: each
-episode's policy reads the next episode's instruction of its batch, or an empty one
-(episodes.jsonl keeps the episode's own as "instruction" and adds "instruction_read").
+--instruction other (a NaVid run or seq2seq-rgb) runs the unimodal ablation: each
+episode's policy reads the next episode's instruction of its batch (episodes.jsonl keeps
+the episode's own as "instruction" and adds "instruction_read").
 The logic lives in `experiments/evaluation.py` (summaries: `experiments/summaries.py`).
 A missing or unreadable run directory or checkpoint prints the reason and exits 2.
 """
@@ -50,8 +50,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                  help='agent: 0 takes the best-scored answer (argmax); > 0 samples candidates (or tokens) '
                       'from the softmax of the scores over the temperature, with --seed')
   p.add_argument('--instruction', default='own', choices=evaluation.INSTRUCTIONS,
-                 help="NaVid run or seq2seq-rgb: the instruction each episode's policy reads: its own, the next "
-                      "episode's of the batch ('other'), or an empty one ('none'): the unimodal ablations")
+                 help="NaVid run or seq2seq-rgb: the instruction each episode's policy reads: its own, or the "
+                      "next episode's of the batch ('other'): the unimodal ablation")
   p.add_argument('--random-stop-prob', type=float, default=0.01, help='random baseline: STOP chance per step')
   p.add_argument('--expert-noise', type=float, default=0.0,
                  help='expert baseline: chance per step that a random move replaces its primitive')

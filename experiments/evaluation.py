@@ -90,11 +90,13 @@ class Policy:
 
 
 NOISE_MOVES = ('random', 'forward')
-# The instruction a trained policy reads in an episode: its own; the next episode's of the
-# same batch (another route, usually another house); or none (an empty text). The last two
-# are the unimodal ablations of VLN (Thomason et al., NAACL 2019): a policy that scores the
-# same without its instruction does not follow it.
-INSTRUCTIONS = ('own', 'other', 'none')
+# The instruction a trained policy reads in an episode: its own, or the next episode's of the
+# same batch (another route, usually another house): the unimodal ablation of VLN (Thomason
+# et al., NAACL 2019), in the form that keeps the text's length and words in distribution.
+# A policy that scores the same with another route's instruction does not follow its own.
+# (No empty-instruction variant: the tokenizer and the agent refuse an instruction without
+# tokens, and any stand-in text would be a choice of ours, not an absence.)
+INSTRUCTIONS = ('own', 'other')
 
 
 def with_instruction(policy: Policy, mode: str) -> Policy:
@@ -114,8 +116,6 @@ def read_texts(policy: Policy, texts: list[str]) -> list[str]:
   """The instructions the policy reads in a batch of episodes with `texts` (`INSTRUCTIONS`)."""
   if policy.instruction == 'own':
     return list(texts)
-  if policy.instruction == 'none':
-    return [''] * len(texts)
   if len(texts) < 2:
     raise ValueError(f"instruction mode 'other' needs batches of at least 2 episodes, got {len(texts)}")
   return list(texts[1:]) + [texts[0]]

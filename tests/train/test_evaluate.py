@@ -111,18 +111,18 @@ def test_query_repeats_count_answers_that_copy_the_last_primitive():
 def test_instruction_ablation_texts():
   agent = evaluation.Policy('navid@0', 'agent')
   assert evaluation.with_instruction(agent, 'own') is agent
-  none = evaluation.with_instruction(agent, 'none')
-  assert evaluation.read_texts(none, ['a', 'b']) == ['', ''] and none.source == {'instruction': 'none'}
   other = evaluation.with_instruction(agent, 'other')
+  assert other.source == {'instruction': 'other'} and other.name == 'navid@0-instr-other'
   assert evaluation.read_texts(other, ['a', 'b', 'c']) == ['b', 'c', 'a']
   assert evaluation.read_texts(agent, ['a']) == ['a']
   with pytest.raises(ValueError, match="'other' needs batches of at least 2 episodes, got 1"):
     evaluation.read_texts(other, ['a'])
-  with pytest.raises(ValueError, match="instruction mode 'mine' unknown"):
-    evaluation.with_instruction(agent, 'mine')
+  for bad in ('mine', 'none'):   # no empty-instruction mode: nothing the model could read
+    with pytest.raises(ValueError, match=f"instruction mode '{bad}' unknown"):
+      evaluation.with_instruction(agent, bad)
   with pytest.raises(ValueError, match="not the 'forward' baseline, which reads no instruction"):
-    evaluation.with_instruction(evaluation.baseline_policy('forward'), 'none')
-  assert evaluate.main(['--baseline', 'forward', '--instruction', 'none', '--episodes', '1']) == 2
+    evaluation.with_instruction(evaluation.baseline_policy('forward'), 'other')
+  assert evaluate.main(['--baseline', 'forward', '--instruction', 'other', '--episodes', '1']) == 2
 
 
 def test_sr_by_length_bins():
