@@ -78,6 +78,9 @@ def main(argv: list[str]) -> int:
   for flag, value in (('--stop-bias', a.stop_bias), ('--temperature', a.temperature)):  # agent-only knobs
     if value and (a.baseline is not None or a.run_dir is None):
       problems.append(f'{flag} {value}: expected 0 unless a NaVid --run-dir is evaluated (no --baseline)')
+  if a.instruction == 'other' and min(a.episodes, a.batch_size) < 2:
+    problems.append(f'--instruction other needs batches of at least 2 episodes (the next episode\'s text), '
+                    f'got --episodes {a.episodes} --batch-size {a.batch_size}')
   if problems:
     print('error: ' + '; '.join(problems), file=sys.stderr)
     return 2

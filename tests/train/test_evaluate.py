@@ -108,7 +108,7 @@ def test_query_repeats_count_answers_that_copy_the_last_primitive():
   assert evaluation._repeats(out, 0) == dict(repeat_queries=3, query_repeats=2)
 
 
-def test_instruction_ablation_texts():
+def test_instruction_ablation_texts(capsys):
   agent = evaluation.Policy('navid@0', 'agent')
   assert evaluation.with_instruction(agent, 'own') is agent
   other = evaluation.with_instruction(agent, 'other')
@@ -122,7 +122,10 @@ def test_instruction_ablation_texts():
       evaluation.with_instruction(agent, bad)
   with pytest.raises(ValueError, match="not the 'forward' baseline, which reads no instruction"):
     evaluation.with_instruction(evaluation.baseline_policy('forward'), 'other')
-  assert evaluate.main(['--baseline', 'forward', '--instruction', 'other', '--episodes', '1']) == 2
+  assert evaluate.main(['--baseline', 'forward', '--instruction', 'other', '--episodes', '2']) == 2
+  assert 'reads no instruction' in capsys.readouterr().err
+  assert evaluate.main(['--run-dir', 'nowhere', '--instruction', 'other', '--episodes', '1']) == 2
+  assert 'needs batches of at least 2 episodes' in capsys.readouterr().err
 
 
 def test_sr_by_length_bins():
