@@ -51,3 +51,18 @@ def instruction_arrays(cfg, instrs):
   for b, ins in enumerate(instrs):
     ids[b, :len(ins)], msk[b, :len(ins)] = ins, True
   return ids, msk
+
+
+def tiny_packed_episode(cfg, params, frames: int = 10, queries=(0, 3, 6, 9)):
+  """A one-row packed trajectory of the tiny model and its encoded frames: (template,
+  branches, meta, hist, cur); branch t asks at frame t with the answer of action t % 10."""
+  tok = tokenizer()
+  tp = sequence.Template.build(tok, cfg)
+  ins = tok.encode_instruction(TEXTS[1], cfg.max_instruction_len)
+  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in queries]
+  meta = sequence.stack([sequence.pack_trajectory(tp, br)])
+  pix = np.random.default_rng(0).integers(0, 256, (1, frames, cfg.vision.image_size, cfg.vision.image_size, 3))
+  ids, msk = instruction_arrays(cfg, [ins])
+  hist, cur = encode_episode(params, cfg, jax.numpy.asarray(pix.astype(np.uint8)), jax.numpy.asarray(ids),
+                             jax.numpy.asarray(msk))
+  return tp, br, meta, hist, cur

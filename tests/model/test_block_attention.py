@@ -132,12 +132,8 @@ def test_packed_forward_blocked_equals_dense():
   """The training forward is the same with either switch (gradients: the attention-level
   test above); the tiny config's key-block budget holds this packed batch (no fallback)."""
   cfg, params = helpers.tiny()
-  tok = helpers.tokenizer()
-  tp = sequence.Template.build(tok, cfg)
-  ins = tok.encode_instruction(helpers.TEXTS[1], cfg.max_instruction_len)
   f = 10
-  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 3, 6, 9)]
-  meta = sequence.stack([sequence.pack_trajectory(tp, br)])
+  tp, br, meta, hist, cur = helpers.tiny_packed_episode(cfg, params, f)
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
   cfg = dataclasses.replace(cfg, packed_attention='blocked')
   block, kb = model.packed_attention_plan(cfg, mask.shape[-1], f)
@@ -146,9 +142,6 @@ def test_packed_forward_blocked_equals_dense():
   assert bool(layers.block_mask(mask, block, kb).ok)
   short = sequence.stack([sequence.pack_trajectory(tp, br[:1])])   # one branch: K covers it all
   assert model.packed_attention_plan(cfg, short.ids.shape[-1], 1) is None
-  frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
-  ids, msk = helpers.instruction_arrays(cfg, [ins])
-  hist, cur = helpers.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
   got = {}
   for impl in ('dense', 'blocked'):
     icfg = dataclasses.replace(cfg, packed_attention=impl)

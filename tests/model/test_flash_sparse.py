@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navid_jax import actions, bench_train, flash_sparse, layers, model, sequence
+from navid_jax import bench_train, flash_sparse, layers, model, sequence
 from navid_jax.config import get_config, override
 
 _spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
@@ -161,15 +161,8 @@ def test_packed_forward_pallas_equals_blocked():
   """`packed_attention=pallas` reaches the kernels in the packed training forward (one
   pallas_call per LLM layer), with remat on, and gives the gather's loss and gradients."""
   cfg, params = helpers.tiny()
-  tok = helpers.tokenizer()
-  tp = sequence.Template.build(tok, cfg)
-  ins = tok.encode_instruction(helpers.TEXTS[1], cfg.max_instruction_len)
   f = 10
-  br = [(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in (0, 3, 6, 9)]
-  meta = sequence.stack([sequence.pack_trajectory(tp, br)])
-  frames = np.random.default_rng(0).integers(0, 256, (1, f, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.uint8)
-  ids, msk = helpers.instruction_arrays(cfg, [ins])
-  hist, cur = helpers.encode_episode(params, cfg, jnp.asarray(frames), jnp.asarray(ids), jnp.asarray(msk))
+  _, _, meta, hist, cur = helpers.tiny_packed_episode(cfg, params, f)
   pcfg = override(cfg, ['packed_attention=pallas', 'remat=true'])   # what --set model.... does
   assert model.packed_attention_plan(pcfg, meta.ids.shape[-1], f) is not None
   w = jnp.asarray(np.random.default_rng(1).standard_normal((1, meta.ids.shape[-1], cfg.llm.width)), jnp.float32)
