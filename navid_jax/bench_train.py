@@ -216,8 +216,11 @@ def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames:
               computed=llm + attn * computed_density + vision)
 
 
-def matmul_rate(n: int, dtype: Any, iters: int = 10, warmup: int = 2) -> dict[str, float]:
-  """Measured FLOP/s of an n^3 jnp.matmul in `dtype` on the default device."""
+def matmul_rate(n: int, dtype: Any, iters: int = 50, warmup: int = 50) -> dict[str, float]:
+  """Measured FLOP/s of an n^3 jnp.matmul in `dtype` on the default device (best of
+  `iters` calls after `warmup` untimed ones: a few calls are too short for a GPU to reach
+  its clocks: with 2 warm-up calls one H200 read 577 and then 466 TFLOP/s, where
+  other H200 runs read 664-675)."""
   ka, kb = jax.random.split(jax.random.key(1))
   a = jax.random.normal(ka, (n, n), jnp.float32).astype(dtype)
   bm = jax.random.normal(kb, (n, n), jnp.float32).astype(dtype)
@@ -421,7 +424,9 @@ def summarize(rows: list[Row]) -> dict[str, Any]:
     s['flop_ratio'] = (ps['gflop_per_sample'] / pk['gflop_per_sample']) if pk and ps else None
     s['goal_speedup_5x'] = None if s['speedup'] is None else bool(s['speedup'] >= 5)
     if name == 'base':
-      s['goal_mfu_40'] = None if pk is None else bool(pk['mfu_pct'] >= 40)
+      # Against the FLOPs the step executes (computed pairs): with dense attention that is the
+      # dense count, but a block-sparse kernel skips tiles the dense count would still credit.
+      s['goal_mfu_40'] = None if pk is None else bool(pk['mfu_computed_pct'] >= 40)
     out[name + (f' [{var}]' if var else '')] = s
   return out
 
@@ -545,9 +550,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for i, var in enumerate(args.variants):
       rows += bench_preset(name, variant_config(cfg, var), args, peak['flops_per_s'],
                            per_sample=args.per_sample and i == 0, variant=var)
+  end = matmul_rate(args.peak_n, jnp.dtype(args.dtype))  # the clocks after the run, for the record
   result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
-                args=vars(args), matmul_peak=peak, rows=rows, summary=summarize(rows))
-  print(head)
+                args=vars(args), matmul_peak=peak, matmul_peak_end=end, rows=rows, summary=summarize(rows))
+  print(head + f' (at the end: {end["flops_per_s"] / 1e12:.1f} TFLOP/s)')
   print(table(rows))
   for name, s in result['summary'].items():
     sp = 'n/a' if s['speedup'] is None else f'{s["speedup"]:.2f}x'

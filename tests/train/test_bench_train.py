@@ -110,7 +110,7 @@ def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
   assert rows[0]['samples_per_step'] == 3 and rows[1]['samples_per_step'] == 3  # batch * queries
   s = saved['summary']['tiny']
   assert s['speedup'] == pytest.approx(res['summary']['tiny']['speedup']) and s['flop_ratio'] > 0
-  assert saved['matmul_peak']['flops_per_s'] > 0
+  assert saved['matmul_peak']['flops_per_s'] > 0 and saved['matmul_peak_end']['flops_per_s'] > 0
   assert len(stub_step) == 3 and stub_step[0][1][1] == 8  # packed carries every frame
   text = capsys.readouterr().out
   # each row is also printed (flushed) as soon as it is measured, before the table
@@ -233,3 +233,14 @@ def test_real_train_step_end_to_end(tmp_path):
   packed = [r for r in rows if r['mode'] == 'packed' and 'loss' in r]
   assert packed and all(np.isfinite(r['loss']) and r['samples_per_s'] > 0 for r in packed)
   assert res['summary']['tiny']['speedup'] is None   # no per-sample pass to compare with
+
+
+def test_base_mfu_goal_counts_computed_pairs():
+  """A block-sparse kernel skips tiles that the dense-mask count still credits: the base MFU
+  goal is judged on the computed pairs, and the matmul peak of the end is recorded too."""
+  pk = dict(preset='base', mode='packed', bucket='all', samples_per_s=10.0, mfu_pct=57.0, mfu_useful_pct=33.0,
+            mfu_computed_pct=38.0, attention='pallas', gflop_per_sample=1.0)
+  assert bench_train.summarize([pk])['base']['goal_mfu_40'] is False
+  assert bench_train.summarize([dict(pk, mfu_computed_pct=41.0)])['base']['goal_mfu_40'] is True
+  r = bench_train.matmul_rate(16, jnp.float32, iters=2, warmup=1)
+  assert r['flops_per_s'] > 0 and r['n'] == 16
