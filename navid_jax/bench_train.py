@@ -243,7 +243,7 @@ def attention_plan(cfg: NaVidConfig, meta: sequence.TokenMeta, frames: int) -> R
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
   ok = bool(layers.block_mask(mask, block, kb).ok)
   dens = math.ceil(t / block) * block * kb * block / t ** 2 if ok else 1.0
-  name = 'pallas' if layers.packed_kernel(cfg.packed_attention) == 'pallas' else 'blocked'
+  name = model.packed_attention_kind(cfg)
   return dict(attention=name if ok else f'{name} (dense fallback)', attn_block=block,
               attn_key_blocks=kb, computed_density=dens)
 

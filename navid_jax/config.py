@@ -158,14 +158,15 @@ class NaVidConfig:
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
   dtype: str = 'float32'         # compute dtype; params stay fp32
   remat: bool = False            # rematerialise LLM blocks in training
-  # Attention of the packed training forward (`model.packed_attention_plan`): 'auto' (blocked
-  # on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's flash
-  # kernel beat blocked:128 by 1.21x on `small`, H200, experiments/BENCHMARKS.md), 'dense',
-  # 'blocked' (block-sparse, exact: `layers.block_mask`, each query block's key blocks
-  # gathered) or 'pallas' (the same blocks by `flash_sparse`'s Pallas kernels, which read the
-  # block lists themselves; on a GPU packed_block must be 16, 32, 64 or 128; not yet timed
-  # there, so 'auto' does not pick it), with query and key blocks of packed_block tokens (a
-  # multiple of 8, at least 8). Static config, so a jitted step is traced once per value.
+  # Attention of the packed training forward (`model.packed_attention_kind`): 'auto' (blocked
+  # on CPU, where XLA's dense path computes every pair; pallas on a GPU, 1.5-1.7x faster per
+  # packed step than cuDNN's dense kernel on H100 and H200, experiments/BENCHMARKS.md),
+  # 'dense', 'blocked' (block-sparse, exact: `layers.block_mask`, each query block's key
+  # blocks gathered) or 'pallas' (the same blocks by `flash_sparse`'s Pallas kernels, which
+  # read the block lists themselves; on a GPU packed_block must be 16, 32, 64 or 128), with
+  # query and key blocks of packed_block tokens (a multiple of 8, at least 8; 32 was the
+  # fastest for `base` on an H100, 128 for `small`, which sets it). Static config, so a
+  # jitted step is traced once per value.
   packed_attention: str = 'auto'
   packed_block: int = 32
 
@@ -211,7 +212,8 @@ PRESETS: dict[str, NaVidConfig] = {
                               cross_every=2, vocab_size=2048, max_text_len=128),
         llm=LLMConfig(vocab_size=2048, width=512, depth=8, heads=8, kv_heads=4, mlp_dim=1408,
                       rope_theta=10000.0, max_len=4096),
-        current_grid=4, history_grid=2, history_capacity=64, max_instruction_len=96),
+        current_grid=4, history_grid=2, history_capacity=64, max_instruction_len=96,
+        packed_block=128),
     # Larger single-GPU model, 112 px frames.
     'base': NaVidConfig(
         vision=VisionConfig(image_size=112, patch_size=14, width=384, depth=8, heads=6, mlp_dim=1536),

@@ -30,10 +30,11 @@ gathers each query block's K key blocks and runs the same function as above on t
 flash kernels (forward and backward) that read the block lists themselves, with no gather
 (interpret mode off GPU, Triton on GPU). Exact: where some query block needs more than K
 key blocks, `BlockMask.ok` is False and the dense path runs instead (`lax.cond`). Whether
-the packed forward uses it is the config's `packed_attention` (`auto`, the default:
-blocked on CPU, where XLA's dense path computes every pair; dense on GPU, where cuDNN's
-flash kernel beat the gather by 1.21x on an H200; or `dense`, `blocked` (the gather),
-`pallas` (the kernels; not yet timed on a GPU)) with blocks of `packed_block` tokens
+the packed forward uses it is the config's `packed_attention` (`model.packed_attention_kind`:
+`auto`, the default, is the gather on CPU, where XLA's dense path computes every pair, and
+the Pallas kernels on a GPU, 1.5-1.7x faster than cuDNN's dense flash kernel on packed
+`small` and `base` steps (H100, H200; experiments/BENCHMARKS.md), where the gather was
+1.21x slower; or `dense`, `blocked` (the gather), `pallas`) with blocks of `packed_block` tokens
 (default 32; the Triton kernels take 16, 32, 64 or 128): static fields, so `--set
 model.packed_attention=pallas model.packed_block=64` picks them and each value is its own
 traced program.
@@ -73,21 +74,6 @@ class PallasBlockMask(BlockMask):
 
 
 BLOCK_KERNELS = ('gather', 'pallas')
-
-
-def packed_blocked(choice: str) -> bool:
-  """Whether a packed forward with `packed_attention=choice` runs block-sparse ('auto':
-  on CPU only)."""
-  if choice not in PACKED_ATTENTION:
-    raise ValueError(f'packed_attention={choice!r} unknown; expected one of {PACKED_ATTENTION}')
-  if choice == 'auto':
-    return jax.default_backend() == 'cpu'
-  return choice in ('blocked', 'pallas')
-
-
-def packed_kernel(choice: str) -> str:
-  """`block_mask`'s kernel for a block-sparse packed forward with `packed_attention=choice`."""
-  return 'pallas' if choice == 'pallas' else 'gather'
 
 
 def block_mask(mask_BTS: jax.Array, block: int = 32, max_blocks: int | None = None,

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import layers, llm, pooling, qformer, sequence, vision
+from navid_jax import flash_sparse, layers, llm, pooling, qformer, sequence, vision
 from navid_jax.config import SPECIAL_TOKENS, NaVidConfig
 from navid_jax.layers import GeluMLP
 
@@ -153,11 +153,29 @@ def packed_key_blocks(cfg: NaVidConfig, block: int, frames: int | None = None) -
   return trunk + math.ceil(branch / block) + 3
 
 
+def packed_attention_kind(cfg: NaVidConfig) -> str:
+  """What the packed forward's attention is on this backend: 'dense', 'blocked' (the gather)
+  or 'pallas' (`flash_sparse`'s kernels). cfg.packed_attention='auto' is 'blocked' on CPU
+  (XLA's dense path computes every pair; the kernels only interpret there) and 'pallas' on a
+  GPU, where they were 1.5-1.7x faster per packed `small` / `base` step than cuDNN's dense
+  kernel (H100 and H200, experiments/BENCHMARKS.md) and the gather 1.21x slower; 'dense'
+  where the kernels cannot take packed_block, the head dim or the dtype, and off CPU and GPU."""
+  if cfg.packed_attention != 'auto':
+    return cfg.packed_attention
+  backend = jax.default_backend()
+  if backend == 'cpu':
+    return 'blocked'
+  if backend in ('gpu', 'cuda') and not flash_sparse.gpu_unfit(cfg.packed_block, cfg.llm.head_dim,
+                                                               cfg.compute_dtype):
+    return 'pallas'
+  return 'dense'
+
+
 def packed_attention_plan(cfg: NaVidConfig, seq_len: int, frames: int | None) -> tuple[int, int] | None:
   """(block, K) where the packed forward computes its attention block-sparse
-  (cfg.packed_attention, cfg.packed_block; which kernel: `layers.packed_kernel`), None where
-  it runs dense: switched off, or K blocks would cover the whole sequence (nothing to skip)."""
-  if not layers.packed_blocked(cfg.packed_attention):
+  (`packed_attention_kind`, cfg.packed_block), None where it runs dense: switched off, or K
+  blocks would cover the whole sequence (nothing to skip)."""
+  if packed_attention_kind(cfg) == 'dense':
     return None
   block = cfg.packed_block
   kb = packed_key_blocks(cfg, block, frames)
@@ -171,7 +189,7 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
   mask = sequence.attention_mask(meta, meta, cfg.history_capacity)
   plan = packed_attention_plan(cfg, mask.shape[-1], None if hist_BFND is None else hist_BFND.shape[1])
   if plan is not None:
-    mask = layers.block_mask(mask, *plan, kernel=layers.packed_kernel(cfg.packed_attention))
+    mask = layers.block_mask(mask, *plan, kernel='pallas' if packed_attention_kind(cfg) == 'pallas' else 'gather')
   logits, hidden, _ = llm.forward(params['llm'], cfg.llm, emb, jnp.asarray(meta.pos), mask,
                                   dtype=cfg.compute_dtype, remat=cfg.remat, return_logits=return_logits)
   return logits, hidden

@@ -78,10 +78,6 @@ def test_block_mask_checks_and_switch():
   np.testing.assert_allclose(layers.attention(q, k, v, bm), layers.attention(q, k, v, mask), atol=1e-6)
   with pytest.raises(ValueError, match=r'BlockMask of a \[10,10\] mask used for T=6 queries and S=6 keys'):
     layers.attention(q[:, :6], k[:, :6], v[:, :6], bm)
-  assert layers.packed_blocked('auto') == (jax.default_backend() == 'cpu')
-  assert not layers.packed_blocked('dense') and layers.packed_blocked('blocked')
-  with pytest.raises(ValueError, match=r"packed_attention='sparse' unknown; expected one of"):
-    layers.packed_blocked('sparse')
   cfg = get_config('tiny')
   assert cfg.packed_attention == 'auto' and cfg.packed_block == 32
   assert config.override(cfg, ['packed_attention=blocked', 'packed_block=128']).packed_block == 128
@@ -93,6 +89,22 @@ def test_block_mask_checks_and_switch():
   with pytest.raises(ValueError, match="packed_block=12: expected a multiple of 8"):
     dataclasses.replace(cfg, packed_block=12)
   assert config.check_packed_block('64') == 64 == config.check_packed_block(64)
+
+
+def test_packed_attention_kind_per_backend(monkeypatch):
+  """'auto' is the gather on CPU and the Pallas kernels on a GPU (dense where they cannot take
+  the block, head dim or dtype, and on other backends); a named choice is kept everywhere."""
+  cfg = get_config('tiny')
+  assert get_config('small').packed_block == 128 and get_config('base').packed_block == 32
+  for backend, want in (('cpu', 'blocked'), ('gpu', 'pallas'), ('tpu', 'dense')):
+    monkeypatch.setattr(model.jax, 'default_backend', lambda b=backend: b)
+    assert model.packed_attention_kind(cfg) == want
+    for named in ('dense', 'blocked', 'pallas'):
+      assert model.packed_attention_kind(dataclasses.replace(cfg, packed_attention=named)) == named
+  monkeypatch.setattr(model.jax, 'default_backend', lambda: 'gpu')
+  assert model.packed_attention_kind(dataclasses.replace(cfg, packed_block=24)) == 'dense'   # Triton: 16..128, pow2
+  assert model.packed_attention_plan(dataclasses.replace(cfg, packed_block=24), 4096, 16) is None
+  assert model.packed_attention_plan(cfg, 4096, 16) is not None
 
 
 def _needed_key_blocks(mask, block):

@@ -147,9 +147,6 @@ def test_gpu_shape_check_and_the_switches():
   with pytest.raises(ValueError, match=r"block_mask kernel='triton' unknown; expected one of"):
     layers.block_mask(bm.dense, 16, kernel='triton')
   assert type(layers.block_mask(bm.dense, 16)) is layers.BlockMask
-  assert layers.packed_blocked('pallas') and layers.packed_blocked('blocked')
-  assert layers.packed_kernel('pallas') == 'pallas' and layers.packed_kernel('blocked') == 'gather'
-  assert layers.packed_kernel('auto') == 'gather'
   assert bench_train.parse_variants('dense,pallas,pallas:64') == ['dense', 'pallas', 'pallas:64']
   with pytest.raises(ValueError, match="'pallas:BLOCK'"):
     bench_train.parse_variants('dense:64')
