@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import eval_report, evaluation, training
+from experiments import eval_report, evaluation, run_dirs, training
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -86,13 +86,13 @@ def main(argv: list[str]) -> int:
     return 2
   try:  # the user's inputs: run directory, checkpoint, preset, step cap
     if a.baseline in evaluation.TRAINED_BASELINES:
-      policy, scfg = evaluation.load_seq2seq(a.run_dir, a.checkpoint, a.preset, a.max_steps)
+      policy, scfg = run_dirs.load_seq2seq(a.run_dir, a.checkpoint, a.preset, a.max_steps)
     elif a.run_dir is not None:
-      policy, scfg = evaluation.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode,
+      policy, scfg = run_dirs.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps, a.decode,
                                             a.stop_bias, a.temperature)
     else:
       policy = evaluation.baseline_policy(a.baseline, a.random_stop_prob, a.expert_noise, a.expert_noise_move)
-      scfg = evaluation.sim_config_for(None, a.preset, a.max_steps)
+      scfg = run_dirs.sim_config_for(None, a.preset, a.max_steps)
     policy = evaluation.with_instruction(policy, a.instruction)
   except (FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)

@@ -5,7 +5,7 @@ Axis legend: B worlds of a batch, T = sim max_steps primitive steps, H = W image
 K recorded episodes (the first `videos` of each split).
 
 What acts (`Policy.kind`):
-  agent    the incremental NaVid agent of a run directory (`load_agent`); decode
+  agent    the incremental NaVid agent of a run directory (`run_dirs.load_agent`); decode
            'candidates' (valid by construction) or 'greedy' (regex-parsed; an answer that
            does not parse is counted invalid and executed as stop, `Info.invalid`).
   random   each step STOP with probability `stop_prob` (default 0.01), else FORWARD /
@@ -19,7 +19,7 @@ What acts (`Policy.kind`):
            drive on), and the expert replans from wherever that leaves it: how much
            per-step disagreement with the expert a policy can afford (experiments/RESULTS.md).
   seq2seq  'seq2seq-rgb', the paper's RGB-Seq2Seq (`navid_jax.seq2seq`) from its run
-           directory (`load_seq2seq`, trained by `python -m experiments.train_seq2seq`):
+           directory (`run_dirs.load_seq2seq`, trained by `python -m experiments.train_seq2seq`):
            argmax over 4 primitives each step, its GRU state carried through the scan.
 Every policy runs under the same rules: one `lax.scan` of T steps; at step T-1 the
 action is forced to STOP (the agent's own step-cap rule, applied to the baselines too,
@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
 from typing import Any, Callable
@@ -53,13 +52,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import eval_report, pipeline, training
+from experiments import eval_report, pipeline
 from experiments.eval_report import rkey
 from experiments import summaries as summaries_lib
-from navid_jax import actions, train_state
-from navid_jax import agent as agent_lib
+from navid_jax import actions
 from navid_jax import seq2seq as s2s_lib
-from navid_jax.config import NaVidConfig
 from sim import config as sim_config
 from sim import env as env_lib
 from sim import episodes as ep_lib
@@ -69,7 +66,7 @@ from sim.config import SimConfig
 SPLITS = ('val_seen', 'val_unseen', 'val_unseen_rxr', 'objectnav')
 RADII = (1.0, 3.0)
 BASELINES = ('random', 'forward', 'expert', 'seq2seq-rgb')
-TRAINED_BASELINES = ('seq2seq-rgb',)   # need their run directory (`load_seq2seq`)
+TRAINED_BASELINES = ('seq2seq-rgb',)   # need their run directory (`run_dirs.load_seq2seq`)
 PRIMITIVE_NAMES = {sim_config.STOP: 'stop', sim_config.FORWARD: 'forward',
                    sim_config.LEFT: 'turn left', sim_config.RIGHT: 'turn right'}
 
@@ -123,12 +120,12 @@ def read_texts(policy: Policy, texts: list[str]) -> list[str]:
 
 def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.0,
                     expert_noise_move: str = 'random') -> Policy:
-  """A baseline by name (`BASELINES`, but not the trained ones: `load_seq2seq`); stop_prob is
+  """A baseline by name (`BASELINES`, but not the trained ones: `run_dirs.load_seq2seq`); stop_prob is
   the random baseline's per-step STOP chance, expert_noise the expert's per-step chance of a
   random move instead of its own."""
   if name in TRAINED_BASELINES:
     raise ValueError(f'baseline {name!r} is a trained policy: load it from its run directory '
-                     f'(load_seq2seq; CLI: --baseline {name} --run-dir DIR)')
+                     f'(run_dirs.load_seq2seq; CLI: --baseline {name} --run-dir DIR)')
   if name not in BASELINES:
     raise ValueError(f'unknown baseline {name!r}; expected one of {BASELINES}')
   if not 0.0 <= stop_prob <= 1.0:
@@ -147,149 +144,10 @@ def baseline_policy(name: str, stop_prob: float = 0.01, expert_noise: float = 0.
   return Policy(name, name, stop_prob=stop_prob, source={'baseline': name, 'stop_prob': stop_prob})
 
 
-# ---- loading a run directory -----------------------------------------------------------
-
-def sim_config_for(model_cfg: NaVidConfig | None, preset: str | None, max_steps: int | None) -> SimConfig:
-  """The sim config to evaluate in: `preset` (training.SIM_PRESET key) or, if None, the sim
-  preset whose image size is the model's ('tiny' without a model, for baselines);
-  max_steps overrides the step cap."""
-  size = None if model_cfg is None else (
-      model_cfg.image_size if isinstance(model_cfg, s2s_lib.Seq2SeqConfig) else model_cfg.vision.image_size)
-  if preset is None and size is None:
-    preset = 'tiny'
-  if preset is None:
-    names = [n for n, c in sim_config.PRESETS.items() if c.image_size == size]
-    if not names:
-      raise ValueError(f'no sim preset renders {size} px frames (the model image size); '
-                       f'sim presets: { {n: c.image_size for n, c in sim_config.PRESETS.items()} }')
-    scfg = sim_config.PRESETS[names[0]]
-  else:
-    if preset not in training.SIM_PRESET:
-      raise ValueError(f'unknown preset {preset!r}; expected one of {sorted(training.SIM_PRESET)}')
-    scfg = sim_config.get_sim_config(training.SIM_PRESET[preset])
-  if max_steps is not None:
-    if max_steps < 1:
-      raise ValueError(f'max_steps must be >= 1, got {max_steps}')
-    scfg = dataclasses.replace(scfg, max_steps=int(max_steps))
-  if size is not None and scfg.image_size != size:
-    raise ValueError(f'sim renders {scfg.image_size} px frames but the model expects {size} px '
-                     f'(its image size); pick the --preset the model was trained with')
-  return scfg
-
-
-def resolve_step(run_dir: str, checkpoint: str | int, writer: str = 'python -m experiments.train') -> int:
-  """'best' | 'latest' | a step number -> a committed step of run_dir (clear errors)."""
-  path = os.path.abspath(os.fspath(run_dir))
-  ckpts = os.path.join(path, train_state.CKPT_SUBDIR)
-  want = f'{ckpts}/<step>/ written by {writer}'
-  if not os.path.isdir(path):
-    raise FileNotFoundError(f'run directory {path!r} does not exist; expected a training run '
-                            f'directory holding {want}')
-  try:
-    steps = train_state.all_steps(path)
-  except Exception as e:  # orbax on a garbled directory
-    raise ValueError(f'checkpoints in {ckpts!r} are unreadable ({type(e).__name__}: {str(e)[:300]}); '
-                     f'expected {want}') from e
-  if not steps:
-    raise FileNotFoundError(f'no committed checkpoint in {ckpts!r}; expected {want}')
-  if checkpoint == 'latest':
-    return steps[-1]
-  if checkpoint == 'best':
-    s = train_state.best_step(path)
-    if s is None:
-      raise FileNotFoundError(f'no checkpoint in {ckpts!r} was saved with evaluation metrics, so '
-                              f'there is no best one (steps {steps}); use --checkpoint latest or a step')
-    return s
-  try:
-    s = int(checkpoint)
-  except (TypeError, ValueError):
-    raise ValueError(f"checkpoint {checkpoint!r} invalid; expected 'best', 'latest' or a step "
-                     f'number among {steps}') from None
-  if s not in steps:
-    raise FileNotFoundError(f'no committed checkpoint at step {s} in {ckpts!r}; have steps {steps}')
-  return s
-
-
-def _read(read, what: str, expected: str):
-  """read(); a missing file stays FileNotFoundError, anything else unreadable becomes a
-  ValueError naming `what` and `expected`."""
-  try:
-    return read()
-  except FileNotFoundError:
-    raise
-  except Exception as e:
-    raise ValueError(f'{what} unreadable ({type(e).__name__}: {str(e)[:300]}); expected {expected}') from e
-
-
-def _restore_params(path: str, step: int, template, where: str):
-  """Params of a committed step (ValueError naming `where` if unreadable or non-finite)."""
-  try:
-    state, _ = train_state.restore(path, step, template)
-  except Exception as e:
-    raise ValueError(f'{where}: state could not be restored ({type(e).__name__}: {str(e)[:300]}); '
-                     f'expected an orbax TrainState of its saved config') from e
-  bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state.params)
-         if not np.all(np.isfinite(x))]
-  if bad:
-    raise ValueError(f'{where}: non-finite parameters in {bad[:4]}; expected finite weights')
-  return jax.device_put(state.params)
-
-
-def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
-               max_steps: int | None = None, decode: str = 'candidates',
-               stop_bias: float = 0.0, temperature: float = 0.0) -> tuple[Policy, SimConfig]:
-  """(agent Policy, sim config) from a run directory: the checkpoint's params, its saved
-  model config and tokenizer (`stop_bias`, `temperature`: `agent.AgentConfig`'s). Missing pieces
-  raise FileNotFoundError, unreadable or mismatched ones ValueError, each naming the path
-  and what was expected."""
-  path = os.path.abspath(os.fspath(run_dir))
-  if os.path.exists(os.path.join(path, s2s_lib.RUN_FILE)):
-    raise ValueError(f'{path!r} is a seq2seq-rgb run directory ({s2s_lib.RUN_FILE}); evaluate it with '
-                     f'--baseline seq2seq-rgb --run-dir {path} (load_seq2seq)')
-  step = resolve_step(path, checkpoint)
-  where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
-  mcfg, tcfg, tok = _read(
-      lambda: (*train_state.load_run_config(path, step), train_state.load_tokenizer(path, step)),
-      f'{where}: saved config or tokenizer', 'the JSON items written by train_state.save')
-  scfg = sim_config_for(mcfg, preset, max_steps)
-  acfg = agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias,
-                               temperature=temperature)  # refused before restoring
-  params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
-  ag = agent_lib.Agent(mcfg, tok, acfg)
-  src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
-  src.update({k: v for k, v in (('stop_bias', stop_bias), ('temperature', temperature)) if v})
-  return Policy(f'navid@{step}', 'agent', ag, params, source=src), scfg
-
-
 def seq2seq_policy(cfg: s2s_lib.Seq2SeqConfig, tok, params, source: dict | None = None) -> Policy:
-  """The seq2seq-rgb Policy of params (training's evaluations and `load_seq2seq`)."""
+  """The seq2seq-rgb Policy of params (training's evaluations and `run_dirs.load_seq2seq`)."""
   return Policy(f'seq2seq-rgb@{(source or {}).get("step", "?")}', 'seq2seq', s2s_lib.Seq2SeqAgent(cfg, tok),
                 params, source=dict(baseline='seq2seq-rgb', **(source or {})))
-
-
-def load_seq2seq(run_dir: str, checkpoint: str | int = 'best', preset: str | None = None,
-                 max_steps: int | None = None) -> tuple[Policy, SimConfig]:
-  """(seq2seq-rgb Policy, sim config) from a `python -m experiments.train_seq2seq` run
-  directory: its seq2seq.json configs, the checkpoint's params and tokenizer. Errors as
-  `load_agent`."""
-  path = os.path.abspath(os.fspath(run_dir))
-  writer = 'python -m experiments.train_seq2seq'
-  marker = os.path.join(path, s2s_lib.RUN_FILE)
-  if os.path.isdir(path) and not os.path.exists(marker):
-    raise FileNotFoundError(f'{marker!r} does not exist: {path!r} is not a seq2seq-rgb run directory; '
-                            f'expected one written by {writer} --run-dir DIR')
-  step = resolve_step(path, checkpoint, writer)
-  where = f'checkpoint step {step} in {os.path.join(path, train_state.CKPT_SUBDIR)!r}'
-  def read():
-    with open(marker, encoding='utf-8') as f:
-      blob = json.load(f)
-    return (train_state.config_from_dict(s2s_lib.Seq2SeqConfig, blob['model']),
-            train_state.config_from_dict(train_state.TrainConfig, blob['train']),
-            train_state.load_tokenizer(path, step))
-  cfg, tcfg, tok = _read(read, f'{marker!r} or the tokenizer of {where}', f'the JSON written by {writer}')
-  scfg = sim_config_for(cfg, preset, max_steps)
-  params = _restore_params(path, step, s2s_lib.abstract_train_state(cfg, tcfg), where)
-  return seq2seq_policy(cfg, tok, params, dict(run_dir=path, step=step, checkpoint=str(checkpoint))), scfg
 
 
 # ---- the batched rollout ---------------------------------------------------------------

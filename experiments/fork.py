@@ -26,7 +26,7 @@ import shutil
 import sys
 import tempfile
 
-from experiments import dagger_loop, evaluation
+from experiments import dagger_loop, run_dirs
 from navid_jax import data, train_state
 
 
@@ -44,7 +44,7 @@ def fork(src: str | os.PathLike, dst: str | os.PathLike, step: str | int = 'best
     raise ValueError(f'--to {dst!r} must lie outside --from {src!r}')
   if os.path.exists(dst) and (not os.path.isdir(dst) or os.listdir(dst)):
     raise FileExistsError(f'--to {dst!r} exists and is not an empty directory; choose a new one')
-  s = evaluation.resolve_step(src, step)  # 'best' | 'latest' | a committed step, or a named error
+  s = run_dirs.resolve_step(src, step)  # 'best' | 'latest' | a committed step, or a named error
   step_dir = os.path.join(src, train_state.CKPT_SUBDIR, str(s))
   if not os.path.isdir(step_dir):
     raise FileNotFoundError(f'checkpoint {s} of {src!r} has no directory {step_dir!r}')

@@ -293,7 +293,7 @@ def make_server(manager: serving.SessionManager, host: str = '127.0.0.1', port: 
 
 
 def main(argv: list[str] | None = None) -> int:
-  from experiments import enable_compile_cache, evaluation  # the evaluator's loader: one loading path
+  from experiments import enable_compile_cache, run_dirs  # the evaluator's loader: one loading path
   ap = argparse.ArgumentParser(prog='python -m experiments.serve', description=__doc__.split('\n')[0])
   ap.add_argument('--run-dir', required=True, help='training run directory (python -m experiments.train)')
   ap.add_argument('--checkpoint', default='best', help="'best', 'latest' or a step number")
@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
   args = ap.parse_args(argv)
   enable_compile_cache()
   try:
-    policy, scfg = evaluation.load_agent(args.run_dir, args.checkpoint, args.preset, args.max_steps, args.decode)
+    policy, scfg = run_dirs.load_agent(args.run_dir, args.checkpoint, args.preset, args.max_steps, args.decode)
     cfg = serving.ServeConfig(max_batch=args.max_batch, idle_timeout_s=args.idle_timeout,
                               max_body_bytes=int(args.max_body_mb * 2**20), batch_wait_ms=args.batch_wait_ms)
   except (FileNotFoundError, ValueError) as e:

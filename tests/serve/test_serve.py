@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluation, robot_client, serve
+from experiments import robot_client, run_dirs, serve
 from navid_jax import actions, serving
 from navid_jax import agent as agent_lib
 from navid_jax import train_state as ts
@@ -54,7 +54,7 @@ def served(tmp_path_factory):
   ck = ts.open_checkpoints(d, cfg, tcfg, helpers.tokenizer())
   ts.save(ck, ts.init_train_state(jax.random.key(0), cfg, tcfg), {}, metrics={'spl': 0.0})
   ck.close()
-  policy, scfg = evaluation.load_agent(d, 'best', max_steps=T)
+  policy, scfg = run_dirs.load_agent(d, 'best', max_steps=T)
   loaded = policy.agent
   served_agent = FrameAgent(loaded.cfg, loaded.tok, loaded.acfg)
   mgr = serving.SessionManager(served_agent, policy.params,

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluate, evaluation
+from experiments import evaluate, evaluation, run_dirs
 from navid_jax import train_state as ts
 from navid_jax.config import get_config
 from sim import geodesic, metrics
@@ -247,13 +247,13 @@ def run_dir(tmp_path_factory):
 
 def test_load_agent(run_dir):
   d, state = run_dir
-  policy, scfg = evaluation.load_agent(d, 'best', max_steps=T)
+  policy, scfg = run_dirs.load_agent(d, 'best', max_steps=T)
   assert policy.kind == 'agent' and policy.source['step'] == 0 and scfg.image_size == 32
   assert scfg.max_steps == T and policy.agent.acfg.max_steps == T
   for a, b in zip(jax.tree.leaves(policy.params), jax.tree.leaves(state.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   assert 'temperature' not in policy.source and 'stop_bias' not in policy.source  # the defaults
-  sampled = evaluation.load_agent(d, 'latest', max_steps=T, temperature=0.5)[0]
+  sampled = run_dirs.load_agent(d, 'latest', max_steps=T, temperature=0.5)[0]
   assert sampled.source['step'] == 0 and sampled.source['temperature'] == 0.5
   assert sampled.agent.acfg.temperature == 0.5
 
@@ -262,23 +262,23 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
   d, state = run_dir
   missing = tmp_path / 'nope'
   with pytest.raises(FileNotFoundError, match=f'{missing}.*does not exist'):
-    evaluation.load_agent(missing)
+    run_dirs.load_agent(missing)
   (tmp_path / 'empty').mkdir()
   with pytest.raises(FileNotFoundError, match='no committed checkpoint'):
-    evaluation.load_agent(tmp_path / 'empty')
+    run_dirs.load_agent(tmp_path / 'empty')
   with pytest.raises(FileNotFoundError, match=r'step 7 .*have steps \[0\]'):
-    evaluation.load_agent(d, 7)
+    run_dirs.load_agent(d, 7)
   with pytest.raises(ValueError, match="'final'"):
-    evaluation.load_agent(d, 'final')
+    run_dirs.load_agent(d, 'final')
   with pytest.raises(ValueError, match='renders 64 px.*expects 32 px'):
-    evaluation.load_agent(d, preset='small')
+    run_dirs.load_agent(d, preset='small')
   # No metrics saved: no best checkpoint.
   nm = tmp_path / 'no_metrics'
   ck = ts.open_checkpoints(nm, get_config('tiny'), ts.get_train_config('tiny'), helpers.tokenizer())
   ts.save(ck, state, {})
   ck.close()
   with pytest.raises(FileNotFoundError, match='--checkpoint latest'):
-    evaluation.load_agent(nm, 'best')
+    run_dirs.load_agent(nm, 'best')
   # Corrupt state files: a ValueError naming the checkpoint, not orbax's traceback.
   bad = tmp_path / 'corrupt'
   shutil.copytree(d, bad)
@@ -286,14 +286,14 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
     if p.is_file():
       p.write_bytes(b'garbage')
   with pytest.raises(ValueError, match=f'checkpoint step 0 in .*{bad.name}.*could not be restored'):
-    evaluation.load_agent(bad, 'latest')
+    run_dirs.load_agent(bad, 'latest')
   cfg_bad = tmp_path / 'corrupt_config'
   shutil.copytree(d, cfg_bad)
   for p in (cfg_bad / 'checkpoints' / '0' / 'config').rglob('*'):
     if p.is_file():
       p.write_text('{not json')
   with pytest.raises((ValueError, FileNotFoundError), match=f'{cfg_bad.name}'):
-    evaluation.load_agent(cfg_bad, 'latest')
+    run_dirs.load_agent(cfg_bad, 'latest')
   # The CLI: the message, exit status 2.
   assert evaluate.main(['--run-dir', str(missing), '--episodes', '1']) == 2
   assert str(missing) in capsys.readouterr().err
@@ -315,7 +315,7 @@ def test_agent_rollout(run_dir, tmp_path):
   rollout compiles into the persistent cache; greedy decoding's host callback does not, so
   greedy is covered by the share arithmetic in test_sampler_failures_left_out)."""
   d, _ = run_dir
-  policy, scfg = evaluation.load_agent(d, 'best', max_steps=T)
+  policy, scfg = run_dirs.load_agent(d, 'best', max_steps=T)
   res = evaluation.run_evaluation(policy, scfg, str(tmp_path), ['val_seen'], episodes=2, videos=1,
                                   log=lambda s: None)
   recs = [json.loads(l) for l in open(tmp_path / 'episodes.jsonl')]

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import evaluate, evaluation, train_seq2seq
+from experiments import evaluate, evaluation, run_dirs, train_seq2seq
 from navid_jax import data, train_state
 from navid_jax import seq2seq as s2s
 
@@ -169,7 +169,7 @@ def test_evaluated_by_the_evaluator(trained, tmp_path, capsys):
   """The checkpoint through load_seq2seq and the evaluator's rollout: on training's
   evaluation episodes the numbers equal training's own evaluation (one rollout path)."""
   src, ds, a, b, res_a2, res_a, res_b, logs, job = trained
-  policy, scfg = evaluation.load_seq2seq(b, 'best', max_steps=60)
+  policy, scfg = run_dirs.load_seq2seq(b, 'best', max_steps=60)
   assert policy.kind == 'seq2seq' and policy.source['step'] == 4 and scfg.image_size == 32
   res = evaluation.run_evaluation(policy, scfg, str(tmp_path), ['val_unseen'], episodes=2, videos=0, batch_size=2,
                                   log=lambda s: None)
@@ -180,9 +180,9 @@ def test_evaluated_by_the_evaluator(trained, tmp_path, capsys):
   assert all(r['primitives'][-1] == 0 and r['queries'] == r['steps'] for r in recs)
   # Errors: a NaVid run dir or a missing one, named; the CLI needs --run-dir for this baseline.
   with pytest.raises(FileNotFoundError, match='not a seq2seq-rgb run directory'):
-    evaluation.load_seq2seq(src)
+    run_dirs.load_seq2seq(src)
   with pytest.raises(ValueError, match='is a seq2seq-rgb run directory'):
-    evaluation.load_agent(b)
+    run_dirs.load_agent(b)
   assert evaluate.main(['--baseline', 'seq2seq-rgb', '--episodes', '1']) == 2
   assert 'needs --run-dir' in capsys.readouterr().err
   assert evaluate.main(['--baseline', 'forward', '--run-dir', str(b)]) == 2
