@@ -159,7 +159,7 @@ class NaVidConfig:
   dtype: str = 'float32'         # compute dtype; params stay fp32
   remat: bool = False            # rematerialise LLM blocks in training
   # Attention of the packed training forward (`model.packed_attention_kind`): 'auto' (blocked
-  # on CPU, where XLA's dense path computes every pair; pallas on a GPU, 1.5-1.7x faster per
+  # on CPU, where XLA's dense path computes every pair; pallas on one GPU, 1.5-1.7x faster per
   # packed step than cuDNN's dense kernel on H100 and H200, experiments/BENCHMARKS.md),
   # 'dense', 'blocked' (block-sparse, exact: `layers.block_mask`, each query block's key
   # blocks gathered) or 'pallas' (the same blocks by `flash_sparse`'s Pallas kernels, which

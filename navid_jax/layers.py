@@ -32,7 +32,7 @@ flash kernels (forward and backward) that read the block lists themselves, with 
 key blocks, `BlockMask.ok` is False and the dense path runs instead (`lax.cond`). Whether
 the packed forward uses it is the config's `packed_attention` (`model.packed_attention_kind`:
 `auto`, the default, is the gather on CPU, where XLA's dense path computes every pair, and
-the Pallas kernels on a GPU, 1.5-1.7x faster than cuDNN's dense flash kernel on packed
+the Pallas kernels on one GPU, 1.5-1.7x faster than cuDNN's dense flash kernel on packed
 `small` and `base` steps (H100, H200; experiments/BENCHMARKS.md), where the gather was
 1.21x slower; or `dense`, `blocked` (the gather), `pallas`) with blocks of `packed_block` tokens
 (default 32; the Triton kernels take 16, 32, 64 or 128): static fields, so `--set
@@ -50,7 +50,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from navid_jax.config import PACKED_ATTENTION
 
 Dtype = Any
 NEG_INF = -1e30

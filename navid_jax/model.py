@@ -159,14 +159,17 @@ def packed_attention_kind(cfg: NaVidConfig) -> str:
   (XLA's dense path computes every pair; the kernels only interpret there) and 'pallas' on a
   GPU, where they were 1.5-1.7x faster per packed `small` / `base` step than cuDNN's dense
   kernel (H100 and H200, experiments/BENCHMARKS.md) and the gather 1.21x slower; 'dense'
-  where the kernels cannot take packed_block, the head dim or the dtype, and off CPU and GPU."""
+  where the kernels cannot take packed_block, the head dim or the dtype, off CPU and GPU,
+  and where the process sees several GPUs: the Pallas call has no SPMD partitioning rule
+  (a sharded step would gather its operands; never run on several GPUs), while cuDNN's
+  dense kernel has one."""
   if cfg.packed_attention != 'auto':
     return cfg.packed_attention
   backend = jax.default_backend()
   if backend == 'cpu':
     return 'blocked'
-  if backend in ('gpu', 'cuda') and not flash_sparse.gpu_unfit(cfg.packed_block, cfg.llm.head_dim,
-                                                               cfg.compute_dtype):
+  if backend in ('gpu', 'cuda') and jax.device_count() == 1 and not flash_sparse.gpu_unfit(
+      cfg.packed_block, cfg.llm.head_dim, cfg.compute_dtype):
     return 'pallas'
   return 'dense'
 

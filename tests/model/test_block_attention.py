@@ -92,8 +92,8 @@ def test_block_mask_checks_and_switch():
 
 
 def test_packed_attention_kind_per_backend(monkeypatch):
-  """'auto' is the gather on CPU and the Pallas kernels on a GPU (dense where they cannot take
-  the block, head dim or dtype, and on other backends); a named choice is kept everywhere."""
+  """'auto' is the gather on CPU and the Pallas kernels on one GPU (dense where they cannot take
+  the block, head dim or dtype, on several GPUs and on other backends); a named choice is kept."""
   cfg = get_config('tiny')
   assert get_config('small').packed_block == 128 and get_config('base').packed_block == 32
   for backend, want in (('cpu', 'blocked'), ('gpu', 'pallas'), ('tpu', 'dense')):
@@ -105,6 +105,9 @@ def test_packed_attention_kind_per_backend(monkeypatch):
   assert model.packed_attention_kind(dataclasses.replace(cfg, packed_block=24)) == 'dense'   # Triton: 16..128, pow2
   assert model.packed_attention_plan(dataclasses.replace(cfg, packed_block=24), 4096, 16) is None
   assert model.packed_attention_plan(cfg, 4096, 16) is not None
+  monkeypatch.setattr(model.jax, 'device_count', lambda: 8)   # several GPUs: cuDNN, which partitions
+  assert model.packed_attention_kind(cfg) == 'dense'
+  assert model.packed_attention_kind(dataclasses.replace(cfg, packed_attention='pallas')) == 'pallas'
 
 
 def _needed_key_blocks(mask, block):
