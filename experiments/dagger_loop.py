@@ -91,7 +91,8 @@ def collect_round(job: training.Job, dc: DaggerConfig, r: int, ds: data.Dataset,
     ids = [tok.encode_instruction(t, job.model.max_instruction_len) for t in w.texts]
     ds.append_shard(sid, dict(frames=roll['frames'], primitives=roll['primitives'], length=valid.sum(1),
                               action=action, query=query, instruction=w.texts, instr_ids=ids, qa=w.qa,
-                              round=r, split='train', episode_id=[f'train:{i}' for i in idx]))
+                              round=r, split='train', episode_id=[f'train:{i}' for i in idx],
+                              **training.leg_fields(w, roll)))
     added += int(query.sum())
     sr = float(np.mean(roll['metrics']['success']))
     log(f'round {r}: {sid} {len(idx)} episodes (beta {beta:.2f}), {int(query.sum())} labelled '

@@ -36,6 +36,9 @@ class Worlds(NamedTuple):
   episodes: Any             # sim.episodes.Episode, batched [B]
   texts: list[str]          # instruction per world
   qa: list[list[tuple[str, str]]]  # scene-QA pairs per world (co-training)
+  clauses: Sequence[Sequence[str]] = ()  # with qa: the R2R-style text cut by leg, one clause
+                                         # per waypoint (`instructions.r2r_clauses`), per world
+                                         # ([] where the split's text is of another style)
 
 
 _BLOCK, _SMALL = 64, 8  # episodes per world-building call: two compiled shapes for every count
@@ -102,13 +105,15 @@ def worlds(split: str, indices: Sequence[int], scfg: SimConfig, seed: int = 0, q
   raw = _valid_raw(split, int(max(indices)) + 1, scfg, seed)
   scenes, eps = _make_blocks(split, np.asarray([raw[i] for i in indices], np.int32), scfg, seed)
   s_np, e_np = jax.device_get((scenes, eps))
-  texts, qas = [], []
+  texts, qas, clauses = [], [], []
+  r2r_style = instructions.instruction_style(split) == 'r2r'
   for b in range(len(indices)):
     sc = type(s_np)(*(x[b] for x in s_np))
     ep = type(e_np)(*(x[b] for x in e_np))
     texts.append(instructions.instruction(sc, ep))
     qas.append(instructions.scene_qa(sc, ep) if qa else [])
-  return Worlds(scenes, eps, texts, qas)
+    clauses.append(instructions.r2r_clauses(sc, ep) if qa and r2r_style else [])
+  return Worlds(scenes, eps, texts, qas, clauses)
 
 
 def executed(prim, live, t, scfg: SimConfig):
@@ -147,26 +152,28 @@ def _collect_fn(scfg: SimConfig):
       live = ~state.done
       prim = jnp.where(live, prim, 0)
       state = step(state, prim)
-      return (state, idx), (frame, prim, live)
+      return (state, idx), (frame, prim, live, idx)
 
-    (state, _), (frames, prims, live) = jax.lax.scan(body, (state, jnp.zeros((b,), jnp.int32)), None,
-                                                     length=scfg.max_steps)
+    (state, _), (frames, prims, live, legs) = jax.lax.scan(body, (state, jnp.zeros((b,), jnp.int32)), None,
+                                                           length=scfg.max_steps)
     metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
-    return jnp.swapaxes(frames, 0, 1), prims.T, live.T, metrics
+    return jnp.swapaxes(frames, 0, 1), prims.T, live.T, legs.T, metrics
   return jax.jit(run)
 
 
 def collect_oracle(w: Worlds, scfg: SimConfig, mesh=None) -> dict:
   """Expert trajectories: frames uint8[B,T,H,W,3], primitives i32[B,T], valid bool[B,T]
-  (steps before the episode ended, the STOP step included), lengths, metrics (per world),
-  metrics_mean (over the worlds, reduced on device). `mesh`: worlds split over its devices."""
+  (steps before the episode ended, the STOP step included), lengths, legs i32[B,T] (the
+  waypoint the expert heads for at step t: the route's leg, `instructions.route`), metrics
+  (per world), metrics_mean (over the worlds, reduced on device). `mesh`: worlds split over
+  its devices."""
   scenes, eps, b = _worlds_on(mesh, w)
-  frames, prims, valid, metrics = _collect_fn(scfg)(scenes, eps)
+  frames, prims, valid, legs, metrics = _collect_fn(scfg)(scenes, eps)
   mean = _masked_mean(metrics, b)
-  frames, prims, valid, metrics, mean = sharding.to_host((frames, prims, valid, metrics, mean))
-  frames, prims, valid, metrics = jax.tree.map(lambda x: x[:b], (frames, prims, valid, metrics))
-  return dict(frames=frames, primitives=prims, valid=valid, lengths=valid.sum(1), metrics=metrics,
-              metrics_mean=mean)
+  out = sharding.to_host((frames, prims, valid, legs, metrics, mean))
+  frames, prims, valid, legs, metrics = jax.tree.map(lambda x: x[:b], out[:5])
+  return dict(frames=frames, primitives=prims, valid=valid, lengths=valid.sum(1), legs=legs,
+              metrics=metrics, metrics_mean=out[5])
 
 
 # -- several devices (navid_jax.sharding): worlds split over the mesh, padded to fill it.
@@ -291,15 +298,15 @@ def _rollout_fn(ag, scfg: SimConfig, keep_frames: bool = True):
       live = ~state.done
       prim = executed(prim, live, t, scfg)
       state = step(state, prim)
-      return (state, ast, idx_next), (frame, prim, live, info.queried & live, label, info.action)
+      return (state, ast, idx_next), (frame, prim, live, info.queried & live, label, info.action, idx_next)
 
     keys = jax.random.split(key, scfg.max_steps)
-    (state, _, _), (frames, prims, live, queried, labels, model_act) = jax.lax.scan(
+    (state, _, _), (frames, prims, live, queried, labels, model_act, legs) = jax.lax.scan(
         body, (state, ast, jnp.zeros((b,), jnp.int32)), (keys, jnp.arange(scfg.max_steps)))
     metrics = jax.vmap(lambda st: env_lib.episode_metrics(st, scfg))(state)
     sw = lambda x: jnp.swapaxes(x, 0, 1)
-    out = dict(primitives=sw(prims), valid=sw(live), queried=sw(queried),
-               labels=sw(labels), model_actions=sw(model_act), metrics=metrics, steps=state.t)
+    out = dict(primitives=sw(prims), valid=sw(live), queried=sw(queried), labels=sw(labels),
+               model_actions=sw(model_act), legs=sw(legs), metrics=metrics, steps=state.t)
     return dict(out, frames=sw(frames)) if keep_frames else out
   return jax.jit(run)
 
@@ -308,7 +315,8 @@ def rollout_agent(ag, params, w: Worlds, scfg: SimConfig, key: jax.Array, beta: 
                   mesh=None, keep_frames: bool = True) -> dict:
   """Run the agent (expert mixing with prob. beta) in the worlds for scfg.max_steps steps.
   Returns numpy: frames (unless not keep_frames), primitives, valid, queried, labels
-  (expert action index at every step), model_actions, steps (per world; the step cap
+  (expert action index at every step), model_actions, legs (the waypoint the expert heads
+  for at every step, as `collect_oracle`'s), steps (per world; the step cap
   forces a stop), metrics (per world, at the sim's success radius), metrics_mean
   (reduced on device). `mesh`: worlds and agent states split over its devices, params
   placed by the sharding rules."""

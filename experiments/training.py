@@ -44,6 +44,11 @@ class RunConfig:
   max_branches: int = 4          # query branches per pack
   reasoning_ratio: float = 0.1   # share of packs that are instruction reasoning
   qa_ratio: float = 0.1          # share of packs that are scene QA
+  progress_ratio: float = 0.0    # share of packs that are instruction progress: at query steps
+                                 # of a trajectory, "which part of the instruction are you
+                                 # carrying out now?" answered with the current leg's clause
+                                 # (`sim.instructions.r2r_clauses`; trajectories collected
+                                 # before 2026-12-22 have no legs and give action packs)
   cotrain_start: int = 0         # training step from which reasoning/QA packs are mixed in
                                  # (0: from the start, as the paper; experiments/RESULTS.md)
   vocab_size: int = 0            # tokenizer size; 0 = the LLM's vocab_size
@@ -95,9 +100,12 @@ class RunConfig:
       raise ValueError(f'RunConfig.prev_dropout={self.prev_dropout} must lie in [0, 1)')
     if self.cotrain_start < 0:
       raise ValueError(f'RunConfig.cotrain_start={self.cotrain_start} must be >= 0')
-    if not 0 <= self.reasoning_ratio + self.qa_ratio <= 1:
-      raise ValueError(f'reasoning_ratio + qa_ratio must lie in [0, 1], got '
-                       f'{self.reasoning_ratio} + {self.qa_ratio}')
+    for name in ('reasoning_ratio', 'qa_ratio', 'progress_ratio'):
+      if not 0 <= getattr(self, name) <= 1:
+        raise ValueError(f'RunConfig.{name}={getattr(self, name)} must lie in [0, 1]')
+    if not self.reasoning_ratio + self.qa_ratio + self.progress_ratio <= 1:
+      raise ValueError(f'reasoning_ratio + qa_ratio + progress_ratio must be at most 1, got '
+                       f'{self.reasoning_ratio} + {self.qa_ratio} + {self.progress_ratio}')
     if self.eval_split not in ep_lib.SPLITS:
       raise ValueError(f'eval_split {self.eval_split!r} unknown; expected one of {ep_lib.SPLITS}')
 
@@ -175,8 +183,11 @@ def make_job(preset: str, run_dir: str, **overrides) -> Job:
 
 # ---- stage 1: tokenizer ----------------------------------------------------------------
 
-def tokenizer_texts(w: pipeline.Worlds, cfg: NaVidConfig) -> list[str]:
+def tokenizer_texts(w: pipeline.Worlds, cfg: NaVidConfig, progress: bool = False) -> list[str]:
+  """The BPE's training text (with `progress`, the progress pack's prompt too; off, the
+  tokenizer of runs without that pack is as it was before the pack existed)."""
   texts = list(w.texts) + [sequence.NAV_PROMPT, sequence.REASON_PROMPT, sequence.QA_PROMPT, 'USER: ASSISTANT:']
+  texts += [sequence.PROGRESS_PROMPT] if progress else []
   texts += [actions.format_action(a, cfg.actions) for a in actions.all_actions(cfg.actions)] * 20
   for pairs in w.qa:
     texts += [f'{q} {a}' for q, a in pairs]
@@ -187,7 +198,8 @@ def get_tokenizer(job: Job, w: pipeline.Worlds) -> Tokenizer:
   path = os.path.join(job.run_dir, 'tokenizer.json')
   if os.path.exists(path):
     return Tokenizer.load(path)
-  tok = train_bpe(tokenizer_texts(w, job.model), job.run.vocab_size or job.model.llm.vocab_size)
+  tok = train_bpe(tokenizer_texts(w, job.model, job.run.progress_ratio > 0),
+                  job.run.vocab_size or job.model.llm.vocab_size)
   tok.save(path)
   return tok
 
@@ -234,9 +246,22 @@ def collect(job: Job, ds: data.Dataset, tok: Tokenizer, log=print) -> None:
     ids = [tok.encode_instruction(t, job.model.max_instruction_len) for t in w.texts]
     ds.append_shard(sid, dict(frames=d['frames'], primitives=d['primitives'], length=d['lengths'],
                               instruction=w.texts, instr_ids=ids, qa=w.qa, round=0, split='train',
-                              episode_id=[f'train:{i}' for i in idx]))
+                              episode_id=[f'train:{i}' for i in idx], **leg_fields(w, d)))
     sr = float(np.mean(d['metrics']['success']))
     log(f'collected {sid}: {len(idx)} oracle episodes, expert SR {sr:.2f}, {time.time() - t0:.1f}s')
+
+
+def leg_fields(w: pipeline.Worlds, roll: dict) -> dict:
+  """A shard's fields for the progress pack: `leg` int8[N,T] (the route leg the expert is on
+  at each step, -1 after the trajectory's end, T its longest) and `clauses` (per trajectory
+  the instruction's clause of each leg, joined by newlines; '' for texts of other styles)."""
+  valid = np.asarray(roll['valid'])
+  t = int(valid.sum(1).max())
+  leg = np.where(valid, np.asarray(roll['legs']), -1)[:, :t].astype(np.int8)
+  clauses = [list(c) for c in (w.clauses or [[] for _ in w.texts])]
+  if any('\n' in c for cs in clauses for c in cs):
+    raise ValueError('an instruction clause holds a newline, the separator of the clauses field')
+  return dict(leg=leg, clauses=['\n'.join(cs) for cs in clauses])
 
 
 # ---- stage 3: batches ------------------------------------------------------------------
@@ -253,15 +278,17 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   ins = tok.encode_instruction(traj['instruction'], cfg.max_instruction_len)
   last = int(traj['length']) - 1
   held_back = step is not None and step < rc.cotrain_start
-  reason, qa = (0.0, 0.0) if held_back else (rc.reasoning_ratio, rc.qa_ratio)
+  reason, qa, progress = (0.0, 0.0, 0.0) if held_back else (rc.reasoning_ratio, rc.qa_ratio, rc.progress_ratio)
   u = rng.random()
   if u < reason:
     return ins, [(last, tp.text_prompt(tok, sequence.REASON_PROMPT), tok.encode(traj['instruction'], add_eos=True))]
   if u < reason + qa and traj.get('qa'):
     q, a = traj['qa'][rng.integers(len(traj['qa']))]
     return ins, [(last, tp.text_prompt(tok, sequence.QA_PROMPT.format(instruction=q)), tok.encode(a, add_eos=True))]
-  prompt = tp.nav_prompt(ins)
   qs = np.nonzero(traj['query'][:last + 1])[0]
+  if reason + qa <= u < reason + qa + progress and traj.get('clauses'):
+    return ins, progress_branches(tok, tp, traj, ins, qs, rc.max_branches, rng)
+  prompt = tp.nav_prompt(ins)
   if rc.branch_draw == 'window':
     start = int(rng.integers(max(1, len(qs) - rc.max_branches + 1)))
     qs = qs[start:start + rc.max_branches]
@@ -272,6 +299,23 @@ def traj_branches(job: Job, tok, tp, traj: dict, rng: np.random.Generator,
   if any(not 0 <= a < len(answers) for a in labels):
     raise ValueError(f'stored action labels {labels} outside 0..{len(answers) - 1}')
   return ins, [(int(t), prompt, *answers[a], rc.stop_weight if a == actions.STOP_INDEX else 1.0) for t, a in zip(qs, labels)]
+
+
+def progress_branches(tok, tp, traj: dict, ins: list[int], qs: np.ndarray, max_branches: int,
+                      rng: np.random.Generator) -> list[tuple]:
+  """The progress pack's branches: up to max_branches of the query steps `qs` drawn
+  uniformly, each asked which part of the instruction the robot is carrying out and
+  answered with the clause of the leg the expert is on there (the trajectory's `leg`
+  and `clauses` fields, `leg_fields`)."""
+  clauses = traj['clauses'].split('\n')
+  legs = np.asarray(traj['leg'])
+  if len(qs) > max_branches:
+    qs = np.sort(rng.choice(qs, max_branches, replace=False))
+  bad = [int(legs[t]) for t in qs if not 0 <= int(legs[t]) < len(clauses)]
+  if bad:
+    raise ValueError(f'stored legs {bad} outside the {len(clauses)} clauses of {traj["instruction"]!r}')
+  prompt = tp.progress_prompt(tok, ins)
+  return [(int(t), prompt, tok.encode(clauses[int(legs[t])], add_eos=True)) for t in qs]
 
 
 def answer_table(tok, acfg, decision_weight: float = 1.0) -> list[tuple[list[int], list[float]]]:

@@ -20,6 +20,8 @@ Per trajectory (arrays of a shard):
   action int32[N,T], query bool[N,T]  `actions.merge_array` of primitives (query steps)
   instr_ids int32[N,L], instr_len int32[N]   instruction token ids (padded with 0)
   round int32[N]            collection round (0 = oracle, r = DAgger round r)
+  leg int8[N,T] (optional)  route leg the expert is on at step t (-1 after length), with
+                            text clauses: the instruction's clause per leg, joined by newlines
   text: instruction, episode_id, split (str each); qa: list of [question, answer] pairs
   plus any extra array with leading axis N, or extra list of N strings, stored as given.
 """
@@ -42,7 +44,7 @@ FORMAT = 'navid_jax.dataset'
 VERSION = 1
 _ID_RE = re.compile(r'[A-Za-z0-9][A-Za-z0-9_.=-]{0,199}')
 _STEP_PAD = {'frames': 0, 'primitives': actions.PAD_PRIMITIVE, 'action': actions.INVALID_INDEX,
-             'query': False}
+             'query': False, 'leg': -1}
 
 
 def _fsync_dir(path: str) -> None:
@@ -139,6 +141,11 @@ def _normalise(shard_id: str, traj: dict, cfg: ActionConfig
     raise ValueError(f'qa must hold one list of (question, answer) pairs per trajectory ({n}), '
                      f'got {len(qa)}')
   text['qa'] = [[[str(q), str(a)] for q, a in pairs] for pairs in qa]
+  if 'leg' in traj:
+    leg = np.asarray(traj['leg'])
+    if leg.ndim != 2 or leg.shape[0] != n or leg.shape[1] < tm or not np.issubdtype(leg.dtype, np.integer):
+      raise ValueError(f'leg must be int[{n},>={tm}] (a route leg per step), got {leg.dtype}{list(leg.shape)}')
+    arrays['leg'] = np.where(valid, leg[:, :tm], -1).astype(np.int8)
   known = set(arrays) | set(text) | {'instr_len'}
   for k, v in traj.items():
     if k in known:
@@ -292,7 +299,8 @@ class Dataset:
 
   def gather(self, indices: Sequence[int], pad_to: int | None = None) -> dict:
     """A batch: step arrays padded to `pad_to` steps (default: the longest of the batch;
-    ValueError if one is longer), instr_ids to the widest; text fields as lists [B]."""
+    ValueError if one is longer), instr_ids to the widest; text fields as lists [B]; only
+    the fields all of them have (shards written before a field existed lack it)."""
     trajs = [self.trajectory(i) for i in indices]
     if not trajs:
       raise ValueError('gather needs at least one index')
@@ -302,7 +310,7 @@ class Dataset:
       raise ValueError(f'trajectory of {tmax} steps does not fit pad_to={pad_to}')
     lmax = max(int(t['instr_len']) for t in trajs)
     out: dict[str, Any] = {}
-    for key in trajs[0]:
+    for key in [k for k in trajs[0] if all(k in t for t in trajs)]:  # fields every shard has
       vals = [t[key] for t in trajs]
       if key in _STEP_PAD:
         pad = lambda v: np.pad(v, [(0, t_pad - len(v))] + [(0, 0)] * (v.ndim - 1),

@@ -49,6 +49,9 @@ NAV_PROMPT = ("Imagine you are a robot programmed for navigation tasks. You have
 REASON_PROMPT = ("You have been given a video of a robot's navigation. Describe the route it "
                  "followed as a navigation instruction.")
 QA_PROMPT = "You have been given a video of a robot's navigation. Answer the question: {instruction}"
+PROGRESS_PROMPT = ("You have been given a video of a robot's navigation so far and an image of the "
+                   "current observation. Its task is: '{instruction}'. Which part of the task is it "
+                   "carrying out now?")
 
 
 class TokenMeta(NamedTuple):
@@ -108,6 +111,11 @@ class Template:
   def text_prompt(self, tok, text: str) -> list[int]:
     """A non-navigation prompt (instruction reasoning, scene QA) + ' ASSISTANT:'."""
     return tok.encode(' ' + text) + list(self.assistant)
+
+  def progress_prompt(self, tok, instruction_ids: Sequence[int]) -> list[int]:
+    """PROGRESS_PROMPT with the (encoded) instruction inside, + ' ASSISTANT:'."""
+    head, tail = PROGRESS_PROMPT.split('{instruction}')
+    return tok.encode(' ' + head) + list(instruction_ids) + tok.encode(tail) + list(self.assistant)
 
   def branch_len(self, prompt_len: int, answer_len: int) -> int:
     return len(self.branch_open) + self.nc + len(self.branch_mid) + prompt_len + answer_len

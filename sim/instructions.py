@@ -10,6 +10,7 @@ Generators, all deterministic in (scene, episode, seed) with seed default episod
                   (what is around you at the start, turn angles, distances in metres,
                   wall colours of rooms entered, which side a landmark is on), other wording.
   objectnav(...)  "Search for {object}, move close to the {object}, and stop."
+  r2r_clauses(...) the R2R-style text cut by the route's legs (one clause per waypoint).
   instruction(...) picks by the episode's split; scene_qa(...) gives (question, answer)
   pairs about the trajectory for co-training.
 Every furniture phrase names an enabled object of the scene by its colour and category
@@ -112,24 +113,35 @@ _R2R = dict(
 def r2r(scene, episode, seed: int | None = None) -> str:
   """R2R-style instruction, e.g. "Leave the bedroom. Turn left and go through the doorway
   into the hallway. Walk past the red chair. Stop next to the blue sofa.\""""
+  return ' '.join(r2r_clauses(scene, episode, seed))
+
+
+def r2r_clauses(scene, episode, seed: int | None = None) -> list[str]:
+  """The R2R-style instruction cut by the route's legs: clause i (one or more sentences)
+  says leg i, the walk toward waypoint i (the first leg's clause starts with the exit
+  sentence where that leg leaves the start room). `r2r` is their join with spaces; the
+  progress co-training pack (`experiments.training`) answers with the current leg's."""
   scene, episode = _np(scene), _np(episode)
   rng = np.random.default_rng(int(episode.seed) if seed is None else seed)
   legs = route(scene, episode)
-  parts = []
-  first = legs[0]
-  if first['kind'] == 'door':
-    parts.append(rng.choice(_R2R['exit']).format(room=room_name(scene, int(episode.start_room))))
+  sentence = lambda p: p[0].upper() + p[1:] + '.'
+  clauses = []
+  if legs and legs[0]['kind'] == 'door':
+    exit_ = sentence(rng.choice(_R2R['exit']).format(room=room_name(scene, int(episode.start_room))))
+  else:
+    exit_ = ''
   for i, leg in enumerate(legs):
     turn = _turn_words(leg['turn'], rng)
     if leg['kind'] == 'door':
-      parts.append(rng.choice(_R2R['door']).format(turn=turn, room=room_name(scene, leg['room_to'])))
+      part = rng.choice(_R2R['door']).format(turn=turn, room=room_name(scene, leg['room_to']))
     elif leg['kind'] == 'landmark':
       side = 'left' if leg['side'] > 0 else 'right'
-      parts.append(rng.choice(_R2R['past']).format(obj=object_name(scene, leg['ref']), side=side))
+      part = rng.choice(_R2R['past']).format(obj=object_name(scene, leg['ref']), side=side)
     else:
-      parts.append(rng.choice(_R2R['goal']).format(obj=object_name(scene, leg['ref']),
-                                                   room=room_name(scene, leg['room_to'])))
-  return ' '.join(p[0].upper() + p[1:] + '.' for p in parts)
+      part = rng.choice(_R2R['goal']).format(obj=object_name(scene, leg['ref']),
+                                             room=room_name(scene, leg['room_to']))
+    clauses.append(((exit_ + ' ') if i == 0 and exit_ else '') + sentence(part))
+  return clauses
 
 
 def _bearing(rel: float) -> str:
@@ -185,12 +197,19 @@ def objectnav(scene, episode) -> str:
   return f'Search for {obj}, move close to the {obj}, and stop.'
 
 
+def instruction_style(split: str) -> str:
+  """'rxr' for val_unseen_rxr, 'objectnav' for objectnav, else 'r2r'."""
+  if split not in ep_lib.SPLITS:
+    raise ValueError(f'unknown split {split!r}; expected one of {ep_lib.SPLITS}')
+  return {'val_unseen_rxr': 'rxr', 'objectnav': 'objectnav'}.get(split, 'r2r')
+
+
 def instruction(scene, episode, seed: int | None = None) -> str:
-  """The split's instruction style: RxR for val_unseen_rxr, objectnav for objectnav, else R2R."""
-  split = ep_lib.SPLITS[int(np.asarray(episode.split))]
-  if split == 'val_unseen_rxr':
+  """The text in the split's style (`instruction_style`)."""
+  style = instruction_style(ep_lib.SPLITS[int(np.asarray(episode.split))])
+  if style == 'rxr':
     return rxr(scene, episode, seed)
-  if split == 'objectnav':
+  if style == 'objectnav':
     return objectnav(scene, episode)
   return r2r(scene, episode, seed)
 

@@ -59,6 +59,26 @@ def test_round_trip_and_merge(tmp_path):
   assert ds2.load_all()['frames'].shape[:2] == (3, 7)
 
 
+def test_legs_cut_pad_and_mix_with_shards_without_them(tmp_path):
+  """`leg` (the progress pack's route leg per step) is cut to each length and padded with -1;
+  a batch over shards with and without it keeps only the fields every shard has."""
+  ds = Dataset(tmp_path)
+  old, new = make_shard(4), make_shard(5, t=9)
+  new['leg'] = np.tile(np.arange(9, dtype=np.int32) // 3, (3, 1))
+  new['clauses'] = ['Exit.\nPass the sofa.\nStop.'] * 3
+  ds.append_shard('old', old)
+  ds.append_shard('new', new)
+  tr = ds.trajectory(4)
+  np.testing.assert_array_equal(tr['leg'], np.arange(new['length'][1]) // 3)
+  assert tr['clauses'].split('\n')[2] == 'Stop.' and 'leg' not in ds.trajectory(0)
+  b = ds.gather([3, 4], pad_to=10)
+  assert b['leg'].shape == (2, 10) and b['leg'][1, new['length'][1]:].max() == -1
+  assert 'leg' not in ds.gather([0, 3]) and ds.gather([0, 3])['frames'].shape[1] == 9
+  bad = dict(make_shard(6), leg=np.zeros((3, 2), np.int32))
+  with pytest.raises(ValueError, match=r'leg must be int\[3,>=7\]'):
+    ds.append_shard('bad', bad)
+
+
 def test_idempotent_append_and_validation(tmp_path):
   ds = Dataset(tmp_path)
   assert ds.append_shard('r1-a', make_shard(1))

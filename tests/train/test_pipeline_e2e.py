@@ -1,4 +1,5 @@
 """End to end on the tiny preset: collection, training, checkpoint, resume, evaluation, DAgger."""
+import dataclasses
 import json
 import os
 
@@ -209,6 +210,9 @@ def test_dagger_round_adds_expert_labelled_samples(runs):
   for i, t in enumerate(trajs):
     q = np.nonzero(t['query'])[0]
     np.testing.assert_array_equal(t['action'][q], labels[i, q])
+    # the expert's leg along the agent's path: from 0, never back (the progress pack's input)
+    assert t['leg'][0] == 0 and (np.diff(t['leg']) >= 0).all()
+    assert t['leg'].max() < len(t['clauses'].split('\n'))
   # Restarted, the finished round is skipped: nothing duplicated.
   n = ds.num_samples
   dagger_loop.run(job, dc, log=lambda s: None)
@@ -324,6 +328,80 @@ def test_cotrain_start_holds_back_reasoning_packs(runs):
   assert late == [[t] for t in traj]  # every pack instruction reasoning from step 10
   with pytest.raises(ValueError, match='cotrain_start'):
     training.RunConfig(cotrain_start=-1)
+
+
+def test_progress_packs_answer_with_the_clause_of_the_current_leg(runs):
+  """Collection stores the expert's route leg per step (from 0, never back, the last one
+  the goal's at the STOP) and the instruction cut by leg; a progress pack asks at query
+  steps which part is being carried out and answers with that leg's clause."""
+  from navid_jax import sequence
+  from navid_jax.tokenizer import Tokenizer
+  a = runs[0]
+  job = training.make_job('tiny', str(a), **dict(OVR, run=dict(OVR['run'], progress_ratio=1.0)))
+  tok = Tokenizer.load(os.path.join(a, 'tokenizer.json'))
+  tp, ds = sequence.Template.build(tok, job.model), data.Dataset(os.path.join(a, 'data'))
+  w = pipeline.worlds('train', [0, 1], job.sim, job.run.seed, qa=True)
+  for i in (0, 1):
+    tr = ds.trajectory(i)
+    clauses, leg = tr['clauses'].split('\n'), tr['leg']
+    assert clauses == list(w.clauses[i]) and ' '.join(clauses) == tr['instruction']
+    assert leg[0] == 0 and (np.diff(leg) >= 0).all() and leg[-1] == len(clauses) - 1
+  b, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0)
+  tgt, br, ids = np.asarray(b.meta.target), np.asarray(b.meta.branch), np.asarray(b.meta.ids)
+  head = tok.encode(' ' + sequence.PROGRESS_PROMPT.split('{instruction}')[0])
+  for r in (0, 1):
+    tr = ds.trajectory(r)
+    clauses, qs = tr['clauses'].split('\n'), np.nonzero(tr['query'])[0]
+    got = [tok.decode([int(x) for x in tgt[r][(tgt[r] >= 0) & (br[r] == k)]]) for k in np.unique(br[r][tgt[r] >= 0])]
+    assert 1 <= len(got) <= job.run.max_branches and all(g in clauses for g in got)
+    want = sorted({clauses[int(tr['leg'][t])] for t in qs})
+    assert set(got) <= set(want)
+    row = list(ids[r])
+    assert any(row[j:j + len(head)] == head for j in range(len(row)))   # the prompt is in the row
+  with pytest.raises(ValueError, match='progress_ratio'):
+    training.RunConfig(progress_ratio=0.95)          # with the default 0.1 + 0.1: over 1
+  with pytest.raises(ValueError, match='progress_ratio=-0.1'):
+    training.RunConfig(progress_ratio=-0.1)
+
+
+def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
+  """`experiments.progress_eval`: a clause's score in a pack of many branches equals its
+  score alone (summed answer log-probability); the pick is the best-scored clause; the
+  time-only ceiling and chance are what their definitions give."""
+  from experiments import progress_eval, run_dirs
+  from navid_jax import sequence
+  a = runs[0]
+  policy, scfg = run_dirs.load_agent(str(a), 'latest', max_steps=OVR['sim']['max_steps'])
+  job = _job(a)
+  w = pipeline.worlds('val_unseen', [0, 1], job.sim, job.run.seed, qa=True)
+  res = progress_eval.evaluate(policy, job, w, rows_per_call=2, max_branches=8)
+  d = pipeline.collect_oracle(w, job.sim)
+  n_q = int(actions.merge_array(d['primitives'], d['valid'], job.model.actions)[1].sum())
+  assert res['queries'] == n_q and res['episodes'] == 2
+  assert 0 <= res['progress_acc'] <= 1 and 0 < res['chance'] <= 1 and 0 < res['time_only'] <= 1
+  assert sum(v['queries'] for v in res['by_leg'].values()) == n_q
+  # one (step, clause) branch alone, against the batched scores of the same pack rows
+  tok, cfg = policy.agent.tok, policy.agent.cfg
+  tp = sequence.Template.build(tok, cfg)
+  fields = training.leg_fields(w, d)
+  n = int(d['lengths'][0])
+  _, query = actions.merge_array(d['primitives'][:1], d['valid'][:1], cfg.actions)
+  traj = dict(frames=d['frames'][0, :n], primitives=d['primitives'][0, :n], query=query[0, :n],
+              leg=fields['leg'][0, :n], clauses=fields['clauses'][0])
+  ins = tok.encode_instruction(w.texts[0], cfg.max_instruction_len)
+  branches, keys = progress_eval.candidate_branches(tok, tp, traj, ins)
+  jb = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=8))
+  fn = progress_eval._score_fn(cfg)
+  many, _ = training.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
+  alone, _ = training.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
+  s_many, s_alone = np.asarray(fn(policy.params, many, 8)), np.asarray(fn(policy.params, alone, 8))
+  np.testing.assert_allclose(s_many[0, 2], s_alone[0, 0], rtol=1e-4, atol=1e-4)
+  assert s_many[0, 4:].max() == 0 and (s_many[0, :4] < 0).all()
+  assert progress_eval.time_only_ceiling(np.array([1, 1, 1, 2]), np.array([0, 0, 1, 1])) == 0.75
+  with pytest.raises(ValueError, match="'own' or 'other'"):
+    progress_eval.evaluate(policy, job, w, instruction='none')
+  with pytest.raises(SystemExit):
+    progress_eval.main(['--run-dir', str(a), '--split', 'objectnav'])
 
 
 def test_expert_agreement_counts_live_queries_only():

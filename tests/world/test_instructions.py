@@ -120,3 +120,19 @@ def test_scene_qa_answers(batch):
     cat = CATEGORIES[int(ep.goal_category)]
     assert qa[f'What colour is the {cat} the trajectory stopped next to?'] == \
         COLOUR_NAMES[int(sc.obj_colour[ep.goal_object])]
+
+
+def test_r2r_clauses_cut_the_instruction_by_leg(batch):
+  """One clause per waypoint; their join is the instruction; the last one names the goal
+  object and each door clause the room the leg enters."""
+  _, rows = batch
+  for sc, ep in rows[:40]:
+    clauses, legs = I.r2r_clauses(sc, ep), I.route(sc, ep)
+    assert len(clauses) == len(legs) == int(ep.n_waypoints)
+    assert ' '.join(clauses) == I.r2r(sc, ep)
+    assert I.object_name(sc, int(ep.goal_object)) in clauses[-1]
+    for c, leg in zip(clauses, legs):
+      assert c[0].isupper() and c.endswith('.')
+      if leg['kind'] == 'door':
+        assert I.room_name(sc, leg['room_to']) in c
+    assert I.r2r_clauses(sc, ep, seed=3) == I.r2r_clauses(sc, ep, seed=3)
