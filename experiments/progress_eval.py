@@ -8,11 +8,13 @@ step, each clause of the episode's instruction is scored as the answer (its summ
 log-probability, one teacher-forced forward over packed branches), and the best one is the
 model's pick. Reported:
   progress_acc    share of query steps whose pick is the expert's current leg;
+  progress_acc_mean  the same with the pick by mean token log-probability, which does not
+                  favour short clauses as the sum does (a long clause sums more terms);
   chance          the mean of 1 / (clauses of the episode) over the same steps;
   time_only       the best a rule that sees only the step number t can score on these
                   steps (for each t the commonest leg among them: fitted on the evaluated
                   steps themselves, so an upper bound for such a rule);
-  by_leg          accuracy split by the true leg (0, 1, ...).
+  by_leg          both accuracies split by the true leg (0, 1, ...).
 The split's instructions must be R2R-style (train, val_seen, val_unseen). --instruction
 other puts the next episode's instruction in the prompt and the Q-Former text, keeping the
 episode's own clauses as the candidates: if the pick is as good with the wrong text, the
@@ -42,7 +44,7 @@ from sim import instructions
 
 @functools.lru_cache(maxsize=None)
 def _score_fn(cfg):
-  """Per-branch summed log-probability of the target tokens: f32[B, max branches]."""
+  """Per-branch summed log-probability of the target tokens and their count: two f32[B, max branches]."""
   def run(params, batch, n_branches):
     hist, cur = model.encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask, batch.prev)
     logits, _ = model.forward_sequence(params, cfg, batch.meta, hist, cur)
@@ -50,7 +52,8 @@ def _score_fn(cfg):
     logp = jax.nn.log_softmax(logits, -1)
     lp = jnp.take_along_axis(logp, jnp.maximum(tgt, 0)[..., None], -1)[..., 0] * (tgt >= 0)
     br = jnp.where(tgt >= 0, jnp.asarray(batch.meta.branch), n_branches)
-    return jax.vmap(lambda l, b: jax.ops.segment_sum(l, b, n_branches + 1)[:n_branches])(lp, br)
+    seg = jax.vmap(lambda l, b: jax.ops.segment_sum(l, b, n_branches + 1)[:n_branches])
+    return seg(lp, br), seg((tgt >= 0).astype(jnp.float32), br)
   return jax.jit(run, static_argnums=2)
 
 
@@ -112,24 +115,27 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
     chunk = rows[i:i + rows_per_call]
     chunk = chunk + [chunk[-1]] * (rows_per_call - len(chunk))    # fixed shape: one compile
     batch, _ = training.rows_batch(job, tp, [r for r, _ in chunk])
-    out = np.asarray(fn(params, jax.device_put(batch), max_branches))
+    out, cnt = (np.asarray(x) for x in fn(params, jax.device_put(batch), max_branches))
     for j, (_, (b, keys)) in enumerate(chunk):
       for k, key in enumerate(keys):
-        scores[(b, *key)] = float(out[j, k])
+        scores[(b, *key)] = (float(out[j, k]), float(cnt[j, k]))
   picks = collections.defaultdict(dict)
   for (b, t, c), s in scores.items():
     picks[(b, t)][c] = s
-  steps, legs, hits, inv = [], [], [], []
+  steps, legs, hits, hits_mean, inv = [], [], [], [], []
   for (b, t), by_c in sorted(picks.items()):
     true = int(fields['leg'][b, t])
     steps.append(t)
     legs.append(true)
-    hits.append(max(by_c, key=by_c.get) == true)
+    hits.append(max(by_c, key=lambda c: by_c[c][0]) == true)
+    hits_mean.append(max(by_c, key=lambda c: by_c[c][0] / max(by_c[c][1], 1.0)) == true)
     inv.append(1.0 / len(by_c))
-  steps, legs, hits = np.asarray(steps), np.asarray(legs), np.asarray(hits)
-  return dict(progress_acc=float(hits.mean()), chance=float(np.mean(inv)),
+  steps, legs, hits, hits_mean = np.asarray(steps), np.asarray(legs), np.asarray(hits), np.asarray(hits_mean)
+  return dict(progress_acc=float(hits.mean()), progress_acc_mean=float(hits_mean.mean()),
+              chance=float(np.mean(inv)),
               time_only=time_only_ceiling(steps, legs), queries=int(len(hits)), episodes=len(w.texts),
-              by_leg={int(g): dict(acc=float(hits[legs == g].mean()), queries=int((legs == g).sum()))
+              by_leg={int(g): dict(acc=float(hits[legs == g].mean()), acc_mean=float(hits_mean[legs == g].mean()),
+                                   queries=int((legs == g).sum()))
                       for g in np.unique(legs)},
               instruction=instruction)
 

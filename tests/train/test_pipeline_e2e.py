@@ -394,9 +394,13 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
   fn = progress_eval._score_fn(cfg)
   many, _ = training.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
   alone, _ = training.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
-  s_many, s_alone = np.asarray(fn(policy.params, many, 8)), np.asarray(fn(policy.params, alone, 8))
+  (s_many, n_many), (s_alone, n_alone) = (tuple(np.asarray(x) for x in fn(policy.params, r, 8)) for r in (many, alone))
   np.testing.assert_allclose(s_many[0, 2], s_alone[0, 0], rtol=1e-4, atol=1e-4)
   assert s_many[0, 4:].max() == 0 and (s_many[0, :4] < 0).all()
+  # the count behind the mean-per-token pick: each branch's answer tokens, nothing for empty slots
+  assert n_many[0, :4].tolist() == [len(br[2]) for br in branches[:4]] and n_many[0, 4:].max() == 0
+  assert n_alone[0, 0] == len(branches[2][2])
+  assert 0 <= res['progress_acc_mean'] <= 1 and all('acc_mean' in v for v in res['by_leg'].values())
   assert progress_eval.time_only_ceiling(np.array([1, 1, 1, 2]), np.array([0, 0, 1, 1])) == 0.75
   with pytest.raises(ValueError, match="'own' or 'other'"):
     progress_eval.evaluate(policy, job, w, instruction='none')
