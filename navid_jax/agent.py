@@ -4,14 +4,19 @@ Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D widt
 V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La) rounded up to 8):
+Cache slots (fixed layout, S = P + Ls + max(Lp + A*Lt, La) + (C+1)*Nh rounded up to 8):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
-  [P, P + (C+1)*Nh)      ring: history frame k at P + (k mod (C+1))*Nh
-  [.., + Ls)             the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
+  [P, P + Ls)            the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
   [.., + max(Lp + A*Lt, La))  answer tokens (greedy, at most La = max_answer_len) or the
                          A answer candidates: the Lp leading tokens all of them share ("The
                          next action is") once, then each candidate's tail of at most Lt
                          tokens (Lp + Lt = Lc, the longest candidate, not La)
+  [ring0, + (C+1)*Nh)    ring: history frame k at ring0 + (k mod (C+1))*Nh
+The slots a step uses are a prefix of the cache: the fixed regions first, then the ring,
+which fills from its front and is full only once the episode passes C+1 frames. Every LLM
+pass reads keys up to the last slot in use (`kv_len`, cuDNN's key length on a GPU), so the
+attention of a query costs what the history holds, not S (the order of the slots is free:
+masks and RoPE positions come from each slot's metadata, not from its index).
 Every slot carries the `sequence.TokenMeta` fields that matter for the mask (kind, frame,
 branch, cand, pos), and masks come from `sequence.attention_mask`, so what the agent
 attends to is what the packed training sequence showed, also after the ring wraps.
@@ -163,13 +168,13 @@ class Agent:
     self.cand_tail_ids, self.cand_tail_mask = jnp.asarray(ids[:, lp:]), jnp.asarray(mask[:, lp:])
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
-    self.ring0 = self.P
     self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
-    self.sfx0 = self.P + self.R * self.nh
+    self.sfx0 = self.P
     self.ans0 = self.sfx0 + self.Ls
+    self.ring0 = self.ans0 + max(self.Lp + self.A * self.Lt, self.La)
     # The same S in both decode modes, rounded up to a multiple of 8: the slack slots are
     # never written, and an even cache length keeps attention on cuDNN without padding it.
-    self.S = -(-(self.ans0 + max(self.Lp + self.A * self.Lt, self.La)) // 8) * 8
+    self.S = -(-(self.ring0 + self.R * self.nh) // 8) * 8
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
     if last_pos >= cfg.llm.max_len:
       raise ValueError(f'max_steps={agent_cfg.max_steps} needs positions up to {last_pos}, beyond '
@@ -239,8 +244,10 @@ class Agent:
                   upd(slots.branch, meta.branch), upd(slots.cand, meta.cand), upd(slots.pos, meta.pos))
     mask = sequence.attention_mask(meta, TokenMeta(*([None] * 4), slots.kind, slots.frame, slots.branch,
                                                    slots.cand, slots.pos, None, None), self.C)
+    # Keys past the last slot in use are PAD, which the mask never allows: leave them out.
+    in_use = jnp.max(jnp.where(slots.kind != PAD, jnp.arange(self.S), -1), axis=1) + 1
     _, hidden, cache = llm.forward(params['llm'], self.cfg.llm, emb, meta.pos, mask, cache, idx,
-                                   dtype=self.cfg.compute_dtype, return_logits=False)
+                                   dtype=self.cfg.compute_dtype, return_logits=False, kv_len_B=in_use)
     return hidden, cache, slots
 
   # ---- act ----------------------------------------------------------------------------
@@ -333,7 +340,7 @@ class Agent:
     allm = TokenMeta(None, None, None, None, *[cat(*[getattr(p[0], f) for p in parts]) for f in fields],
                      None, None)
     # Clear the previous query's suffix and answer slots, then write everything in one pass.
-    region = jnp.arange(self.S) >= self.sfx0
+    region = (jnp.arange(self.S) >= self.sfx0) & (jnp.arange(self.S) < self.ring0)
     slots = state.slots._replace(kind=jnp.where(region & need[:, None], PAD, state.slots.kind))
     hidden, cache, slots = self._run(params, state.cache, slots, allm, cat(*[p[1] for p in parts]),
                                      cat(*[p[2] for p in parts]))
@@ -357,7 +364,7 @@ class Agent:
 
       def fallback():
         # The candidates' slots are cleared for the rows decoded token by token.
-        ans = (jnp.arange(self.S) >= self.ans0) & miss[:, None]
+        ans = (jnp.arange(self.S) >= self.ans0) & (jnp.arange(self.S) < self.ring0) & miss[:, None]
         sl = slots._replace(kind=jnp.where(ans, PAD, slots.kind))
         answer, action, c, sl = free(miss, cache, sl)
         return (jnp.where(hit[:, None], cand_ans, answer), jnp.where(hit, a_hit, action), c, sl)

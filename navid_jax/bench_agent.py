@@ -70,6 +70,7 @@ def cache_info(ag: agent_lib.Agent, batch: int = 1) -> dict[str, Any]:
   c = ag.cfg.llm
   per_slot = c.depth * 2 * c.kv_heads * c.head_dim * jnp.dtype(ag.cfg.compute_dtype).itemsize
   return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, Lc=ag.Lc, Lp=ag.Lp, Lt=ag.Lt, S=ag.S,
+              ring0=ag.ring0,
               bytes_per_slot=per_slot,
               bytes_per_episode=ag.S * per_slot, bytes=batch * ag.S * per_slot)
 
@@ -239,8 +240,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   ag = bench.agents['candidates']
   c = cache_info(ag)
   rows.header.update(cache=c, param_dtype=jnp.dtype(jax.tree_util.tree_leaves(bench.params)[0].dtype).name)
-  print(f'[{args.preset}] cache: S = P + (C+1)*Nh + Ls + max(Lp + A*Lt, La), rounded up to 8 = {c["P"]} + {c["R"]}*{c["Nh"]} + '
-        f'{c["Ls"]} + max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) -> {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
+  print(f'[{args.preset}] cache: S = P + Ls + max(Lp + A*Lt, La) + (C+1)*Nh, rounded up to 8 = {c["P"]} + {c["Ls"]} + '
+        f'max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) + {c["R"]}*{c["Nh"]} -> {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
         f'{c["bytes_per_episode"] / 2**30:.3f} GiB per episode', flush=True)
   if hist[-1] > ag.C:
     print(f'warning: history {hist[-1]} > ring capacity {ag.C}: the window holds only {ag.C} frames')
@@ -266,7 +267,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
         rows.append(_error(dict(base, mode='fill', hist=h), e))
         ours = []
     for mode in ours:
-      row = dict(base, mode=f'ours_{mode}', hist=h, llm_tokens=floor['ours'][mode]['llm_tokens'])
+      row = dict(base, mode=f'ours_{mode}', hist=h, llm_tokens=floor['ours'][mode]['llm_tokens'],
+                 kv_slots=ag.ring0 + min(h + 1, ag.R) * ag.nh)  # the keys its query reads (of S)
       try:
         work = jax.tree_util.tree_map(jnp.copy, state)
         r = bench.time_query(mode, work, args.iters, args.warmup)
@@ -290,7 +292,8 @@ def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int
   """Where a query step's time goes, at B = 1: one frame through the vision tower alone and
   through the whole frame encoder (ViT, Q-Former, pooling, projector); and the LLM pass
   alone over as many tokens as (b)'s query (append + suffix + candidates) into a cache of
-  the agent's S slots (causal mask over the cache: the same matmul and attention sizes).
+  the agent's S slots, all of them read (causal mask over the cache: the matmul sizes of a
+  query, and the attention of one whose ring is full, past C+1 frames).
   With `profile`, each part's row also gets its kernel table (navid_jax.profiling)."""
   cfg, p = bench.cfg, bench.params
   ag = bench.agents['candidates']
@@ -372,7 +375,7 @@ def throughput_section(args, rows: Recorder) -> None:
     rows.append(row)
 
 
-COLS = ('section', 'preset', 'mode', 'hist', 'batch', 'llm_tokens', 'ms_median', 'ms_min', 'steps_per_s',
+COLS = ('section', 'preset', 'mode', 'hist', 'batch', 'llm_tokens', 'kv_slots', 'ms_median', 'ms_min', 'steps_per_s',
         'floor_ratio', 'answer_valid', 'error')
 
 

@@ -165,7 +165,8 @@ def attention_choice(impl: str | None):
 
 
 def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
-              mask_BTS: jax.Array | None = None, scale: float | None = None) -> jax.Array:
+              mask_BTS: jax.Array | None = None, scale: float | None = None,
+              kv_len_B: jax.Array | None = None) -> jax.Array:
   """Softmax attention with grouped-query heads.
 
   q [B,T,N,H], k/v [B,S,K,H] with N a multiple of K (GQA; K == N is plain MHA),
@@ -173,7 +174,17 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
   A row whose mask is all False returns zeros (not NaN). mask may be a `BlockMask`
   (`block_mask`): the same result, computed over the allowed blocks only (a
   `PallasBlockMask`: by the Pallas kernels).
+  kv_len int [B] (optional): row b attends to keys [0, kv_len[b]) only (ANDed into the
+  mask). On cuDNN it is the kernel's key sequence length, so the key tiles past it are not
+  computed: a KV cache filled from its front (the agent's) costs what it holds, not S.
   """
+  if kv_len_B is not None:
+    if isinstance(mask_BTS, BlockMask):
+      raise ValueError('kv_len_B cannot be combined with a BlockMask')
+    s = k_BSKH.shape[1]
+    kv_len_B = jnp.clip(jnp.asarray(kv_len_B, jnp.int32), 1, s)  # >= 1: an empty row keeps key 0 (zeroed)
+    within = jnp.arange(s)[None, None, :] < kv_len_B[:, None, None]
+    mask_BTS = within if mask_BTS is None else (mask_BTS[None] if mask_BTS.ndim == 2 else mask_BTS) & within
   if isinstance(mask_BTS, BlockMask):
     bm = mask_BTS
     if bm.dense.shape[1:] != (q_BTNH.shape[1], k_BSKH.shape[1]):
@@ -194,8 +205,8 @@ def attention(q_BTNH: jax.Array, k_BSKH: jax.Array, v_BSKH: jax.Array,
   if attention_impl(q_BTNH, k_BSKH, v_BSKH) == 'cudnn':
     if t % 2 or k_BSKH.shape[1] % 2:
       q2, k2, v2, m2 = pad_to_even(q_BTNH, k_BSKH, v_BSKH, mask_BTS)
-      return _attention_cudnn(q2, k2, v2, m2, scale)[:, :t]
-    return _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale)
+      return _attention_cudnn(q2, k2, v2, m2, scale, kv_len_B)[:, :t]
+    return _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale, kv_len_B)
   q_BTKGH = q_BTNH.reshape(b, t, k, g, h)
   logits_BKGTS = jnp.einsum('BTKGH,BSKH->BKGTS', q_BTKGH, k_BSKH,
                             preferred_element_type=jnp.float32) * scale
@@ -224,10 +235,11 @@ def pad_to_even(q_BTNH, k_BSKH, v_BSKH, mask_BTS=None):
   return pad(q_BTNH, pt), pad(k_BSKH, ps), pad(v_BSKH, ps), mask
 
 
-def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):
+def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale, kv_len_B=None):
   """cuDNN flash attention (GQA native). The boolean mask becomes cuDNN's additive bias.
   A row with no allowed key is given key 0 (an all -inf row makes NaN gradients in cuDNN's
-  backward) and its output is zeroed here, so no gradient flows through it."""
+  backward) and its output is zeroed here, so no gradient flows through it. kv_len [B]
+  (>= 1, already in the mask): cuDNN's padding mask, its key sequence lengths."""
   mask_B1TS = None
   if mask_BTS is not None:
     if mask_BTS.ndim == 2:
@@ -237,7 +249,7 @@ def _attention_cudnn(q_BTNH, k_BSKH, v_BSKH, mask_BTS, scale):
     first_S = jnp.arange(mask_BTS.shape[-1]) == 0
     mask_B1TS = (mask_BTS | (~any_BT[..., None] & first_S))[:, None]
   out_BTNH = jax.nn.dot_product_attention(q_BTNH, k_BSKH, v_BSKH, mask=mask_B1TS, scale=scale,
-                                          implementation='cudnn')
+                                          key_value_seq_lengths=kv_len_B, implementation='cudnn')
   if mask_BTS is not None:
     out_BTNH = jnp.where(any_BT[:, :, None, None], out_BTNH, 0).astype(q_BTNH.dtype)
   return out_BTNH

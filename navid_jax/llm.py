@@ -85,7 +85,7 @@ class Attention(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x_BTD, cos, sin, mask_BTS, kv, write_idx_BT):
+  def __call__(self, x_BTD, cos, sin, mask_BTS, kv, write_idx_BT, kv_len_B=None):
     c, dt = self.cfg, self.dtype
     d, n, k, h = c.width, c.heads, c.kv_heads, c.head_dim
     q_BTNH = Proj(d, n * h, (d, n, h), 'BTD,DNH->BTNH', dt, name='q_proj')(x_BTD)
@@ -99,7 +99,7 @@ class Attention(nn.Module):
       v_LBSKH = _write_cache(kv[1], self.layer, write_idx_BT, v_BTKH)
       kv = (k_LBSKH, v_LBSKH)
       o_BTNH = attention(q_BTNH, k_LBSKH[self.layer].astype(dt), v_LBSKH[self.layer].astype(dt),
-                         mask_BTS)
+                         mask_BTS, kv_len_B=kv_len_B)
     out_BTD = Proj(n * h, d, (n, h, d), 'BTNH,NHD->BTD', dt, name='o_proj')(o_BTNH)
     return out_BTD, kv
 
@@ -111,11 +111,11 @@ class Block(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x_BTD, cos, sin, mask_BTS, kv, write_idx_BT):
+  def __call__(self, x_BTD, cos, sin, mask_BTS, kv, write_idx_BT, kv_len_B=None):
     c = self.cfg
     h = RMSNorm(c.norm_eps, self.dtype, name='input_layernorm')(x_BTD)
     a, kv = Attention(c, self.layer, self.dtype, name='self_attn')(h, cos, sin, mask_BTS, kv,
-                                                                   write_idx_BT)
+                                                                   write_idx_BT, kv_len_B)
     x_BTD = x_BTD + a
     h = RMSNorm(c.norm_eps, self.dtype, name='post_attention_layernorm')(x_BTD)
     return x_BTD + SwiGLU(c.mlp_dim, self.dtype, name='mlp')(h), kv
@@ -138,11 +138,11 @@ class LLaMA(nn.Module):
                           self.dtype, out_fp32=True)
 
   def __call__(self, embeds_BTD, positions_BT, mask_BTS, kv=None, write_idx_BT=None,
-               return_logits=True):
+               return_logits=True, kv_len_B=None):
     cos, sin = rope_tables(positions_BT, self.cfg.head_dim, self.cfg.rope_theta)
     x_BTD = embeds_BTD.astype(self.dtype)
     for blk in self.layers:
-      x_BTD, kv = blk(x_BTD, cos, sin, mask_BTS, kv, write_idx_BT)
+      x_BTD, kv = blk(x_BTD, cos, sin, mask_BTS, kv, write_idx_BT, kv_len_B)
     hidden_BTD = self.norm(x_BTD)
     return (self.head(hidden_BTD) if return_logits else None), hidden_BTD, kv
 
@@ -191,21 +191,26 @@ def embed(params: Params, ids_BT: jax.Array, dtype: Dtype = jnp.float32) -> jax.
 def forward(params: Params, cfg: LLMConfig, embeds_BTD: jax.Array, positions_BT: jax.Array,
             mask_BTS: jax.Array, cache: KVCache | None = None, write_idx_BT: jax.Array | None = None,
             dtype: Dtype = jnp.float32, remat: bool = False, return_logits: bool = True,
-            ) -> tuple[jax.Array | None, jax.Array, KVCache | None]:
+            kv_len_B: jax.Array | None = None) -> tuple[jax.Array | None, jax.Array, KVCache | None]:
   """Decoder over input embeddings.
 
   embeds [B,T,D]; positions int [B,T] (RoPE ids, < cfg.max_len); mask bool [B,T,S]
   (also [1,T,S] or [T,S]; True = may attend), S = T without cache, S = cache length with one.
   With `cache` (k, v [L,B,S,K,H]) the new tokens' keys/values are written at slots
   write_idx [B,T] (slot -1 or S: not written, for padding) before attending over all S.
+  kv_len [B] (with a cache): row b's keys are in slots [0, kv_len[b]) after the write, and
+  attention reads only those (`layers.attention`); the caller guarantees the mask allows
+  nothing past them.
   Returns (logits [B,T,V] fp32, or None if not return_logits; final-normed hidden [B,T,D]
   in `dtype`; the updated cache or None).
   """
   _check_forward(cfg, embeds_BTD, positions_BT, mask_BTS, cache, write_idx_BT)
   kv = None if cache is None else (cache.k, cache.v)
   model = LLaMA(cfg, jnp.dtype(dtype), remat)
+  if kv_len_B is not None and cache is None:
+    raise ValueError('kv_len_B given without a cache')
   logits, hidden, kv = model.apply({'params': params}, embeds_BTD, positions_BT, mask_BTS, kv,
-                                   write_idx_BT, return_logits)
+                                   write_idx_BT, return_logits, kv_len_B)
   return logits, hidden, (None if kv is None else KVCache(*kv))
 
 

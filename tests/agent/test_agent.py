@@ -112,7 +112,8 @@ def test_candidate_scores_equal_from_scratch(setup):
   logits computed without cache, one full sequence per candidate; the choice is their argmax,
   and also the argmax of the from-scratch log-likelihoods ('sum')."""
   tok, cfg, params, ag, instr, frames, forced = setup
-  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and 0 <= ag.S - (ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)) < 8 and ag.S % 8 == 0
+  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and ag.ring0 == ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)
+  assert 0 <= ag.S - (ag.ring0 + ag.R * ag.nh) < 8 and ag.S % 8 == 0
   st = ag.reset(params, instr[:1])
   st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
   ids, msk = helpers.instruction_arrays(cfg, instr[:1])
@@ -130,7 +131,8 @@ def test_candidate_scores_equal_from_scratch(setup):
   np.testing.assert_allclose(info.scores[0], ref, atol=1e-4)
   assert int(info.action[0]) == int(np.argmax(ref)) == int(np.argmax(sums))
   flat = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, share_answer_prefix=False))
-  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and 0 <= flat.S - flat.ans0 - ag.A * ag.Lc < 8
+  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and flat.ring0 - flat.ans0 == max(ag.A * ag.Lc, ag.La)
+  assert 0 <= flat.S - flat.ring0 - flat.R * flat.nh < 8
 
 
 def test_stop_bias_moves_the_choice_not_the_scores(setup):
@@ -168,6 +170,22 @@ def test_suffix_sized_to_the_instructions_gives_the_same_logits(setup, batched):
     agent_lib.Agent(cfg, tok, acfg(3)).reset(params, instr)
   with pytest.raises(ValueError, match='exceeds the model'):
     agent_lib.Agent(cfg, tok, acfg(cfg.max_instruction_len + 1))
+
+
+def test_cache_fills_from_its_front(setup, batched):
+  """The slots in use are a prefix of the cache (what lets attention read only them): after
+  frame t the last one is the ring's frame t, until the ring (C+1 frames) is full; no slot
+  past it is ever written."""
+  tok, cfg, params, ag, instr, frames, forced = setup
+  in_use = lambda st: (np.max(np.where(np.asarray(st.slots.kind) != sequence.PAD, np.arange(ag.S), -1), 1) + 1)
+  st = ag.reset(params, instr)
+  np.testing.assert_array_equal(in_use(st), ag.P)
+  for t in range(ag.R + 1):
+    st, _, _ = ag.act(params, st, frames[:, t], jax.random.key(t), jnp.asarray(forced[t]))
+    np.testing.assert_array_equal(in_use(st), ag.ring0 + min(t + 1, ag.R) * ag.nh)
+  final, _, _ = batched
+  np.testing.assert_array_equal(in_use(final), ag.ring0 + ag.R * ag.nh)
+  assert ag.ring0 + ag.R * ag.nh <= ag.S < ag.ring0 + ag.R * ag.nh + 8
 
 
 def test_batched_equals_one_by_one(setup, batched):

@@ -126,7 +126,7 @@ def test_filled_state_is_the_agents_own(tiny_bench):
                                        jax.random.key(i))
     assert bool(info.queried[0])
   assert int(filled.t[0]) == int(st.t[0]) == h
-  ring = slice(ag.ring0, ag.sfx0)
+  ring = slice(ag.ring0, ag.ring0 + ag.R * ag.nh)
   np.testing.assert_allclose(np.asarray(filled.cache.k)[:, :, ring], np.asarray(st.cache.k)[:, :, ring],
                              atol=1e-5)
   np.testing.assert_allclose(np.asarray(filled.cache.v)[:, :, ring], np.asarray(st.cache.v)[:, :, ring],

@@ -94,6 +94,39 @@ def test_cudnn_matches_xla_forward_and_grads(monkeypatch, t, s, n, k, h, masked)
     assert float(jnp.max(jnp.abs(gc - gx))) <= 3e-2 * float(jnp.max(jnp.abs(gx)))
 
 
+def test_kv_len_leaves_out_the_keys_past_it():
+  """kv_len[b]: row b attends to keys [0, kv_len[b]) only, the same as that mask (and as
+  attention over the first kv_len keys); 0 is taken as 1 (key 0, as for an empty row)."""
+  q, kk, v = _qkv(3, 3, 4, 9, 4, 2, 8, jnp.float32)
+  mask = jnp.asarray(np.random.default_rng(1).random((3, 4, 9)) > 0.2)
+  kv_len = jnp.asarray([9, 5, 2], jnp.int32)
+  with jax.default_matmul_precision('highest'):
+    att = jax.jit(layers.attention)
+    got = np.asarray(att(q, kk, v, mask, None, kv_len))
+    want = np.asarray(att(q, kk, v, mask & (jnp.arange(9) < kv_len[:, None, None])))
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    for b, n in enumerate((9, 5, 2)):  # the keys past kv_len change nothing
+      np.testing.assert_allclose(got[b], np.asarray(att(q[b:b + 1], kk[b:b + 1, :n], v[b:b + 1, :n],
+                                                        mask[b:b + 1, :, :n]))[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(att(q, kk, v, None, None, jnp.zeros((3,), jnp.int32))),
+                               np.asarray(att(q, kk[:, :1], v[:, :1])), atol=1e-6)
+  with pytest.raises(ValueError, match='BlockMask'):
+    layers.attention(q, kk, v, layers.block_mask(mask, 8), kv_len_B=kv_len)
+
+
+@pytest.mark.gpu
+def test_cudnn_kv_len_matches_xla():
+  """cuDNN's key lengths (its padding mask) with a bias mask: the XLA path's result."""
+  q, kk, v, mask = _case(40, 128, 8, 2, 64, True)
+  kv_len = jnp.asarray([100, 37], jnp.int32)
+  outs = {}
+  for impl in ('xla', 'cudnn'):
+    with layers.attention_choice(impl):
+      outs[impl] = jax.jit(lambda q, kk, v: layers.attention(q, kk, v, mask, kv_len_B=kv_len))(q, kk, v)
+  o_x, o_c = (outs[i].astype(jnp.float32) for i in ('xla', 'cudnn'))
+  assert float(jnp.max(jnp.abs(o_c - o_x))) <= 2e-2 * float(jnp.max(jnp.abs(o_x)))
+
+
 def test_bench_traces_each_attention_choice_anew(monkeypatch):
   """NAVID_ATTENTION is read at trace time, and jax keeps a traced function across jax.jit
   wrappers of the same Python function: the benchmarks that time several choices in one
