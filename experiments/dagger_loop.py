@@ -122,7 +122,8 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
     added = sum(rec['num_samples'] for rec in ds.shards if rec['id'].startswith(f'dagger{r}-'))
     rec = dict(round=r, beta=beta_of(dc, r), samples_added=added,
                dataset_trajectories=ds.num_trajectories, dataset_samples=ds.num_samples,
-               train_steps=rjob.train.total_steps, **{k: result[k] for k in ('sr', 'spl', 'ne', 'os')})
+               train_steps=rjob.train.total_steps,
+               **{k: result[k] for k in ('sr', 'sr_lo', 'sr_hi', 'spl', 'ne', 'os')})
     records.append(rec)
     data.write_json_atomic(os.path.join(job.run_dir, 'dagger.json'), {'rounds': records}, indent=1)
     with tblog.EventWriter(job.run_dir, '.dagger') as tb:  # per round, at its last training step
@@ -135,8 +136,11 @@ def run(job: training.Job, dc: DaggerConfig, log=print) -> list[dict]:
 
 
 def format_table(records: list[dict]) -> str:
-  head = '| round | beta | samples added | dataset samples | train steps | SR | SPL | NE | OS |\n'
+  """dagger.md: a row per round; SR with its 95% Wilson interval (not in the records of
+  rounds run before it was kept)."""
+  head = '| round | beta | samples added | dataset samples | train steps | SR [95% CI] | SPL | NE | OS |\n'
   head += '|---|---|---|---|---|---|---|---|---|\n'
+  ci = lambda r: f" [{r['sr_lo']:.3f}, {r['sr_hi']:.3f}]" if 'sr_lo' in r else ''
   return head + ''.join(
       f"| {r['round']} | {r['beta']:.2f} | {r['samples_added']} | {r['dataset_samples']} | {r['train_steps']} "
-      f"| {r['sr']:.3f} | {r['spl']:.3f} | {r['ne']:.2f} | {r['os']:.3f} |\n" for r in records)
+      f"| {r['sr']:.3f}{ci(r)} | {r['spl']:.3f} | {r['ne']:.2f} | {r['os']:.3f} |\n" for r in records)

@@ -92,7 +92,7 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
   tp = sequence.Template.build(tok, cfg)
   d = pipeline.collect_oracle(w, job.sim)
   fields = training.leg_fields(w, d)
-  rows, keys_of_row = [], []
+  rows = []
   for b in range(len(w.texts)):
     n = int(d['lengths'][b])
     _, query = actions.merge_array(d['primitives'][b:b + 1], d['valid'][b:b + 1], cfg.actions)

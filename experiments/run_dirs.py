@@ -128,7 +128,7 @@ def load_agent(run_dir: str, checkpoint: str | int = 'best', preset: str | None 
   acfg = agent_lib.AgentConfig(decode=decode, max_steps=scfg.max_steps, stop_bias=stop_bias,
                                temperature=temperature)  # refused before restoring
   params = _restore_params(path, step, train_state.abstract_train_state(mcfg, tcfg), where)
-  ag = agent_lib.Agent(mcfg, tok, acfg)
+  ag = training.agent_for(mcfg, tok, acfg)  # shared with training's own: one compile per config
   src = dict(run_dir=path, step=step, checkpoint=str(checkpoint), decode=decode)
   src.update({k: v for k, v in (('stop_bias', stop_bias), ('temperature', temperature)) if v})
   return Policy(f'navid@{step}', 'agent', ag, params, source=src), scfg

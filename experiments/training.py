@@ -8,8 +8,9 @@ Stages, each resumable from the run directory:
      (instruction reasoning, scene QA) by ratio, evaluation on fixed val_unseen episodes
      with the incremental agent every `eval_every` steps, orbax checkpoints (best by SPL).
 Metrics go to run_dir/log.jsonl and, as TensorBoard scalars (train/loss, train/answer_acc
-(token accuracy on answer tokens), train/lr, train/grad_norm, train/tok_per_s, eval/sr,
-eval/spl, eval/ne, eval/os, ...), to event files in run_dir (`navid_jax.tblog`).
+(token accuracy on answer tokens), train/lr, train/grad_norm, train/tok_per_s, eval/sr
+and its 95% Wilson interval eval/sr_lo, eval/sr_hi, eval/spl, eval/ne, eval/os, ...), to event
+files in run_dir (`navid_jax.tblog`).
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from navid_jax import agent as agent_lib
 from navid_jax.config import NaVidConfig, get_config, replace_nested
 from navid_jax.tokenizer import Tokenizer, train_bpe
 from sim import episodes as ep_lib
+from sim import metrics as metrics_lib
 from sim.config import SimConfig, get_sim_config
 
 
@@ -427,7 +429,10 @@ def evaluate(job: Job, tok, params, w: pipeline.Worlds, key, agent_cfg=None, mes
   ag = agent_for(job.model, tok, agent_cfg) if agent_cfg is not None else job_agent(job, tok)
   roll = pipeline.rollout_agent(ag, params, w, job.sim, key, beta=0.0, mesh=mesh, keep_frames=False)
   m = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in roll['metrics'].items()}
-  res = dict(sr=m['success'], spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
+  # SR's 95% Wilson interval: at a few % over 128 episodes it is ~8 points wide, and the
+  # best of several such evaluations (the best checkpoint) tends to be the top of its noise.
+  lo, hi = metrics_lib.success_interval(roll['metrics']['success'])
+  res = dict(sr=m['success'], sr_lo=lo, sr_hi=hi, spl=m['spl'], ne=m['ne'], os=m['oracle_success'], tl=m['tl'],
              ndtw=m['ndtw'], episodes=len(w.texts), steps=float(np.mean(roll['steps'])),
              **action_shares(roll['model_actions'][roll['queried']], job.model.actions))
   if job.run.eval_agreement:
@@ -455,8 +460,8 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 # ---- curves ------------------------------------------------------------------------------
 
 TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
-TB_EVAL = ('sr', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn', 'agree',
-           'agree_prior', 'agree_prev_prior', 'agree_stop', 'agree_false_stop', 'agree_train', 'agree_train_prior',
+TB_EVAL = ('sr', 'sr_lo', 'sr_hi', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn',
+           'agree', 'agree_prior', 'agree_prev_prior', 'agree_stop', 'agree_false_stop', 'agree_train', 'agree_train_prior',
            'agree_train_prev_prior', 'agree_train_stop', 'agree_train_false_stop')
 
 

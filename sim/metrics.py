@@ -148,8 +148,14 @@ def aggregate(per_episode: dict) -> dict:
     out[k] = float(np.mean(m[k][valid])) if valid.any() else float('nan')
   out['episodes'] = int(valid.size)
   out['invalid'] = int((~valid).sum())
-  out['success_ci95'] = list(wilson_interval(int(np.sum(m['success'] > 0.5)), int(m['success'].size)))
+  out['success_ci95'] = list(success_interval(m['success']))
   return out
+
+
+def success_interval(success) -> tuple[float, float]:
+  """95% Wilson interval of SR from per-episode success values (1.0 / 0.0)."""
+  success = np.asarray(success)
+  return wilson_interval(int(np.sum(success > 0.5)), int(success.size))
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:

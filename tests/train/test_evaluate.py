@@ -1,6 +1,7 @@
 """The evaluator (`experiments/evaluation.py`, `python -m experiments.evaluate`): metrics of
 a scripted policy equal `sim.metrics` on its trajectories, the expert's SR, the outputs,
-determinism, clear errors for missing or corrupt run directories, and one agent run.
+determinism, clear errors for missing or corrupt run directories (the agent's own run:
+tests/train/test_pipeline_e2e.py, on a trained run directory, sharing training's compile).
 
 All on the tiny sim preset with a 60-step cap; the forward run's rollout is compiled once
 (same batch size and recorded-frame count) and shared by the tests that use it."""
@@ -307,30 +308,3 @@ def test_bad_run_dirs(run_dir, tmp_path, capsys):
   assert '--temperature 1.0: expected 0 unless a NaVid --run-dir' in capsys.readouterr().err
   assert evaluate.main(['--run-dir', str(d), '--temperature', '-1', '--episodes', '1']) == 2
   assert 'temperature must be a finite number >= 0, got -1.0' in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_agent_rollout(run_dir, tmp_path):
-  """The untrained agent from the run directory, end to end (candidate scoring: its
-  rollout compiles into the persistent cache; greedy decoding's host callback does not, so
-  greedy is covered by the share arithmetic in test_sampler_failures_left_out)."""
-  d, _ = run_dir
-  policy, scfg = run_dirs.load_agent(d, 'best', max_steps=T)
-  res = evaluation.run_evaluation(policy, scfg, str(tmp_path), ['val_seen'], episodes=2, videos=1,
-                                  log=lambda s: None)
-  recs = [json.loads(l) for l in open(tmp_path / 'episodes.jsonl')]
-  assert all(r['queries'] >= 1 and len(r['actions']) == r['queries'] for r in recs)
-  assert all(r['primitives'][-1] == STOP and len(r['primitives']) == r['steps'] for r in recs)
-  assert res['splits']['val_seen']['valid_action_share'] == 1.0
-  assert res['splits']['val_seen']['one_pass_share'] == 1.0  # candidate scoring
-  assert res['source']['step'] == 0 and res['kind'] == 'agent'
-  assert (tmp_path / 'media' / 'val_seen_00000.gif').exists() and (tmp_path / 'report.html').exists()
-  # the ablation: each episode reads the next one's instruction (the same compiled rollout)
-  other = evaluation.with_instruction(policy, 'other')
-  res = evaluation.run_evaluation(other, scfg, str(tmp_path / 'other'), ['val_seen'], episodes=2, videos=0,
-                                  log=lambda s: None)
-  recs2 = [json.loads(l) for l in open(tmp_path / 'other' / 'episodes.jsonl')]
-  assert [r['instruction'] for r in recs2] == [r['instruction'] for r in recs]
-  assert recs[0]['instruction'] != recs[1]['instruction']
-  assert [r['instruction_read'] for r in recs2] == [recs[1]['instruction'], recs[0]['instruction']]
-  assert res['source']['instruction'] == 'other' and res['policy'] == 'navid@0-instr-other'

@@ -58,8 +58,10 @@ def test_collection_training_and_evaluation(runs):
   ds = data.Dataset(os.path.join(a, 'data'))
   assert ds.num_trajectories == 2 and ds.num_samples > 0
   assert any('expert SR 1.00' in s for s in logs)
+  from sim.metrics import wilson_interval
   for r in (res_a, res_b):
     assert r['episodes'] == 2 and 0 <= r['sr'] <= 1 and np.isfinite(r['ne'])
+    assert (r['sr_lo'], r['sr_hi']) == wilson_interval(round(2 * r['sr']), 2) and r['sr_lo'] <= r['sr'] <= r['sr_hi']
   assert train_state.all_steps(a)[-1] == 4
   assert any('time limit: stopped' in s and 'at step 1 of 4' in s for s in logs)
   assert any('resumed from step 1' in s for s in logs)
@@ -189,12 +191,44 @@ def test_training_evaluation_equals_the_evaluator(runs):
   np.testing.assert_array_equal(roll['primitives'], out['primitives'])
 
 
+def test_evaluate_a_trained_run_directory(runs, tmp_path):
+  """`experiments.evaluate` of run B's best checkpoint, end to end (candidate scoring), with
+  the compiled rollout of training's own evaluation (`run_dirs.load_agent` gives training's
+  Agent for the same config). Greedy decoding's host callback is covered by the share
+  arithmetic of tests/train/test_evaluate.py."""
+  from experiments import evaluation, run_dirs
+  _, b, _, res_b, _ = runs
+  job = _job(b)
+  policy, scfg = run_dirs.load_agent(b, 'best', max_steps=job.sim.max_steps)
+  assert scfg == job.sim and policy.agent is training.job_agent(job, train_state.load_tokenizer(b))
+  res = evaluation.run_evaluation(policy, scfg, str(tmp_path), [job.run.eval_split], episodes=2, videos=0,
+                                  log=lambda s: None)
+  recs = [json.loads(l) for l in open(tmp_path / 'episodes.jsonl')]
+  assert all(r['queries'] >= 1 and len(r['actions']) == r['queries'] for r in recs)
+  assert all(r['primitives'][-1] == actions.STOP and len(r['primitives']) == r['steps'] for r in recs)
+  summ = res['splits'][job.run.eval_split]
+  assert summ['valid_action_share'] == 1.0 and summ['one_pass_share'] == 1.0  # candidate scoring
+  assert summ['radius']['1.0']['success'] == pytest.approx(res_b['sr'])  # the training evaluation's episodes
+  assert res['source']['step'] == 4 and res['kind'] == 'agent' and (tmp_path / 'report.html').exists()
+  # the ablation: each episode reads the next one's instruction (the same compiled rollout)
+  other = evaluation.with_instruction(policy, 'other')
+  res = evaluation.run_evaluation(other, scfg, str(tmp_path / 'other'), [job.run.eval_split], episodes=2,
+                                  videos=0, log=lambda s: None)
+  recs2 = [json.loads(l) for l in open(tmp_path / 'other' / 'episodes.jsonl')]
+  assert [r['instruction'] for r in recs2] == [r['instruction'] for r in recs]
+  assert recs[0]['instruction'] != recs[1]['instruction']
+  assert [r['instruction_read'] for r in recs2] == [recs[1]['instruction'], recs[0]['instruction']]
+  assert res['source']['instruction'] == 'other' and res['policy'] == 'navid@4-instr-other'
+
+
 def test_dagger_round_adds_expert_labelled_samples(runs):
   a, *_ = runs
   job = _job(a)
   dc = dagger_loop.DaggerConfig(rounds=1, episodes_per_round=2, steps_per_round=1)
   recs = dagger_loop.run(job, dc, log=lambda s: None)
   assert recs[0]['round'] == 1 and recs[0]['samples_added'] > 0 and recs[0]['train_steps'] == 5
+  assert recs[0]['sr_lo'] <= recs[0]['sr'] <= recs[0]['sr_hi']
+  assert f"| {recs[0]['sr']:.3f} [{recs[0]['sr_lo']:.3f}, {recs[0]['sr_hi']:.3f}] |" in open(os.path.join(a, 'dagger.md')).read()
   sc = tblog.read_scalars(str(a))
   assert sc['dagger/sr'] == [(5, pytest.approx(recs[0]['sr']))] and sc['dagger/samples_added'][0][1] > 0
   ds = data.Dataset(os.path.join(a, 'data'))
@@ -406,6 +440,15 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
     progress_eval.evaluate(policy, job, w, instruction='none')
   with pytest.raises(SystemExit):
     progress_eval.main(['--run-dir', str(a), '--split', 'objectnav'])
+
+
+def test_dagger_table_reads_rounds_with_and_without_the_interval():
+  """dagger.md of a resumed run: rounds recorded before the SR interval was kept have none."""
+  old = dict(round=1, beta=0.75, samples_added=10, dataset_samples=100, train_steps=600, sr=0.0234375,
+             spl=0.02, ne=9.01, os=0.03)
+  new = dict(old, round=2, sr_lo=0.008, sr_hi=0.067)
+  rows = dagger_loop.format_table([old, new]).splitlines()
+  assert len(rows) == 4 and '| 0.023 | 0.020 |' in rows[2] and '| 0.023 [0.008, 0.067] | 0.020 |' in rows[3]
 
 
 def test_expert_agreement_counts_live_queries_only():
