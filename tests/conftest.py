@@ -49,3 +49,18 @@ def pytest_collection_modifyitems(config, items):
   for item in items:
     if 'gpu' in item.keywords and not has_gpu:
       item.add_marker(skip)
+
+
+
+# NAVID_COMPILE_LOG=FILE: every compile of the run, with the test that caused it, appended
+# to FILE (tests/helpers.py `log_compiles`; `python tests/compile_census.py FILE` sums it).
+if os.environ.get('NAVID_COMPILE_LOG'):
+  import importlib.util
+  _spec = importlib.util.spec_from_file_location('_census_helpers', pathlib.Path(__file__).parent / 'helpers.py')
+  _helpers = importlib.util.module_from_spec(_spec)
+  _spec.loader.exec_module(_helpers)
+  _COMPILES = _helpers.log_compiles(os.environ['NAVID_COMPILE_LOG'])
+
+  @pytest.hookimpl(tryfirst=True)
+  def pytest_runtest_setup(item):
+    _COMPILES.test = item.nodeid
