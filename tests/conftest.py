@@ -11,6 +11,18 @@ import pytest
 # client; a level the caller sets in XLA_FLAGS wins.
 if '--xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
   os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' --xla_backend_optimization_level=2').strip()
+# XLA's older elemental emitters in place of its CPU fusion emitters: on jaxlib 0.10 a cold
+# suite takes 324 s against 447 s (2 cores, 2026-12-24; a rollout compiles in 10.2 s against
+# 13.1 s and runs in 0.11 s against 0.08 s). Only on the jaxlib line it was measured on: XLA
+# aborts on a flag it does not know, and a later one must be measured again. A setting the
+# caller gives wins.
+try:
+  import jaxlib.version as _jv
+  _JAXLIB = tuple(int(x) for x in _jv.__version__.split('.')[:2])
+except (ImportError, ValueError):
+  _JAXLIB = (0, 0)
+if (0, 10) <= _JAXLIB < (0, 11) and '--xla_cpu_use_fusion_emitters' not in os.environ.get('XLA_FLAGS', ''):
+  os.environ['XLA_FLAGS'] = (os.environ['XLA_FLAGS'] + ' --xla_cpu_use_fusion_emitters=false').strip()
 
 _CACHE = pathlib.Path(os.environ.get('NAVID_JAX_CACHE', pathlib.Path(__file__).resolve().parent.parent / '.jax_cache'))
 jax.config.update('jax_compilation_cache_dir', str(_CACHE))
