@@ -85,7 +85,7 @@ def _valid_raw(split: str, n: int, scfg: SimConfig, seed: int) -> tuple[int, ...
   found, scanned = _VALID.get((split, scfg, seed), ((), 0))
   out = list(found)
   while len(out) < n:
-    size = _SMALL if n - len(out) <= _SMALL // 2 else _BLOCK
+    size = _SMALL if n - len(out) <= _SMALL else _BLOCK  # up to 8 wanted: blocks of 8 (no 64 compile)
     _, eps = _make_blocks(split, np.arange(scanned, scanned + size), scfg, seed)
     out += [scanned + i for i in np.nonzero(np.asarray(eps.valid))[0]]
     scanned += size
