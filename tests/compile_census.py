@@ -1,16 +1,43 @@
-"""Sum a NAVID_COMPILE_LOG file (tests/helpers.py `log_compiles`): seconds of tracing,
-lowering and XLA compilation by test module and by function, and persistent-cache hits.
+"""The suite's compile census: `log_compiles` writes a NAVID_COMPILE_LOG file (installed by
+tests/conftest.py and the 8-device subprocess when the variable is set); run as a script,
+this sums it: seconds of tracing, lowering and XLA compilation by test module and by
+function, and persistent-cache hits.
 
     NAVID_COMPILE_LOG=/tmp/compiles.txt python -m pytest -n 2 --dist loadscope tests
     python tests/compile_census.py /tmp/compiles.txt [--top 40]
 """
 import argparse
 import collections
+import logging
+import os
 import re
 import sys
+import time
 
 _PAT = re.compile(r'Finished (tracing \+ transforming|jaxpr to MLIR module conversion|XLA compilation of) '
                   r'(.+?) in ([0-9.eE+-]+) sec')
+
+
+def log_compiles(path: str, test: str = '(no test)'):
+  """Append one line per jax trace, lowering, XLA compile and persistent-cache hit of this
+  process to `path`: time, pid, the handler's `test` (set it as tests start), the message.
+  Returns the handler."""
+  import jax
+
+  class Lines(logging.Handler):
+    def emit(self, record):
+      msg = record.getMessage().splitlines()[0]
+      if msg.startswith(('Finished', 'Compiling ')) or 'cache hit' in msg.lower():
+        with open(path, 'a') as f:
+          f.write(f'{time.time():.1f}\t{os.getpid()}\t{self.test}\t{msg[:300]}\n')
+
+  handler = Lines(logging.DEBUG)
+  handler.test = test
+  jax.config.update('jax_log_compiles', True)
+  for name in ('jax._src.dispatch', 'jax._src.interpreters.pxla', 'jax._src.compiler', 'jax._src.compilation_cache'):
+    logging.getLogger(name).addHandler(handler)
+    logging.getLogger(name).setLevel(logging.DEBUG)
+  return handler
 
 
 def parse(lines, shapes_in_name: bool = False):
@@ -48,9 +75,7 @@ def main(argv=None) -> int:
   print(f'{"module":58s} {"trace":>7s} {"lower":>7s} {"compile":>8s} {"hits":>5s}')
   for mod, c in sorted(by_mod.items(), key=lambda kv: -sum(kv[1].values())):
     print(f'{mod:58s} {c["trace"]:7.1f} {c["lower"]:7.1f} {c["compile"]:8.1f} {hits[mod]:5d}')
-  tot = collections.Counter()
-  for _, _, stage, _, s in rows:
-    tot[stage] += s
+  tot = sum(by_mod.values(), collections.Counter())
   print(f'{"total":58s} {tot["trace"]:7.1f} {tot["lower"]:7.1f} {tot["compile"]:8.1f} {sum(hits.values()):5d}')
   fn = collections.defaultdict(lambda: [0.0, 0, set()])
   for mod, _, stage, name, s in rows:

@@ -5,12 +5,19 @@ import pathlib
 import jax
 import pytest
 
+
+def _default_xla_flag(name: str, value: str):
+  """--name=value appended to XLA_FLAGS unless the caller set that flag."""
+  if f'--{name}' not in os.environ.get('XLA_FLAGS', ''):
+    os.environ['XLA_FLAGS'] = f"{os.environ.get('XLA_FLAGS', '')} --{name}={value}".strip()
+
+
 # LLVM at -O2 in place of XLA's default -O3 for the CPU backend: the suite is mostly
 # compiles of small programs it then runs briefly, and -O2 compiles them about 15% faster
 # (a rollout: 33.6 s against 39.0 s) with the same run time. Set before jax makes its CPU
 # client; a level the caller sets in XLA_FLAGS wins.
-if '--xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
-  os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' --xla_backend_optimization_level=2').strip()
+_default_xla_flag('xla_backend_optimization_level', '2')
+
 # XLA's older elemental emitters in place of its CPU fusion emitters: on jaxlib 0.10 a cold
 # suite takes 324 s against 447 s (2 cores, 2026-12-24; a rollout compiles in 10.2 s against
 # 13.1 s and runs in 0.11 s against 0.08 s). Only on the jaxlib line it was measured on: XLA
@@ -21,8 +28,8 @@ try:
   _JAXLIB = tuple(int(x) for x in _jv.__version__.split('.')[:2])
 except (ImportError, ValueError):
   _JAXLIB = (0, 0)
-if (0, 10) <= _JAXLIB < (0, 11) and '--xla_cpu_use_fusion_emitters' not in os.environ.get('XLA_FLAGS', ''):
-  os.environ['XLA_FLAGS'] = (os.environ['XLA_FLAGS'] + ' --xla_cpu_use_fusion_emitters=false').strip()
+if (0, 10) <= _JAXLIB < (0, 11):
+  _default_xla_flag('xla_cpu_use_fusion_emitters', 'false')
 
 _CACHE = pathlib.Path(os.environ.get('NAVID_JAX_CACHE', pathlib.Path(__file__).resolve().parent.parent / '.jax_cache'))
 jax.config.update('jax_compilation_cache_dir', str(_CACHE))
@@ -63,15 +70,14 @@ def pytest_collection_modifyitems(config, items):
       item.add_marker(skip)
 
 
-
 # NAVID_COMPILE_LOG=FILE: every compile of the run, with the test that caused it, appended
-# to FILE (tests/helpers.py `log_compiles`; `python tests/compile_census.py FILE` sums it).
+# to FILE (`python tests/compile_census.py FILE` sums it).
 if os.environ.get('NAVID_COMPILE_LOG'):
   import importlib.util
-  _spec = importlib.util.spec_from_file_location('_census_helpers', pathlib.Path(__file__).parent / 'helpers.py')
-  _helpers = importlib.util.module_from_spec(_spec)
-  _spec.loader.exec_module(_helpers)
-  _COMPILES = _helpers.log_compiles(os.environ['NAVID_COMPILE_LOG'])
+  _spec = importlib.util.spec_from_file_location('_compile_census', pathlib.Path(__file__).parent / 'compile_census.py')
+  _census = importlib.util.module_from_spec(_spec)
+  _spec.loader.exec_module(_census)
+  _COMPILES = _census.log_compiles(os.environ['NAVID_COMPILE_LOG'])
 
   @pytest.hookimpl(tryfirst=True)
   def pytest_runtest_setup(item):

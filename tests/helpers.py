@@ -25,29 +25,6 @@ TEXTS = [
 encode_episode = jax.jit(model.encode_episode, static_argnums=(1,))
 
 
-def log_compiles(path: str, test: str = '(no test)'):
-  """Append one line per jax trace, lowering, XLA compile and persistent-cache hit of this
-  process to `path`: time, pid, the handler's `test` (set it as tests start), the message.
-  The census of where the suite's compile time goes (tests/compile_census.py)."""
-  import logging
-  import time
-
-  class Lines(logging.Handler):
-    def emit(self, record):
-      msg = record.getMessage().splitlines()[0]
-      if msg.startswith(('Finished', 'Compiling ')) or 'cache hit' in msg.lower():
-        with open(path, 'a') as f:
-          f.write(f'{time.time():.1f}\t{os.getpid()}\t{self.test}\t{msg[:300]}\n')
-
-  handler = Lines(logging.DEBUG)
-  handler.test = test
-  jax.config.update('jax_log_compiles', True)
-  for name in ('jax._src.dispatch', 'jax._src.interpreters.pxla', 'jax._src.compiler', 'jax._src.compilation_cache'):
-    logging.getLogger(name).addHandler(handler)
-    logging.getLogger(name).setLevel(logging.DEBUG)
-  return handler
-
-
 def cpu_devices_env(n: int) -> dict:
   """The environment for a subprocess on n CPU devices (the count is fixed when jax
   starts), keeping the XLA flags this process has (conftest's compile level)."""

@@ -29,7 +29,10 @@ _spec = importlib.util.spec_from_file_location('helpers', ROOT / 'tests' / 'help
 helpers = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(helpers)
 if os.environ.get('NAVID_COMPILE_LOG'):
-  helpers.log_compiles(os.environ['NAVID_COMPILE_LOG'], 'tests/shard/multi_device_checks.py')
+  _spec = importlib.util.spec_from_file_location('compile_census', ROOT / 'tests' / 'compile_census.py')
+  _census = importlib.util.module_from_spec(_spec)
+  _spec.loader.exec_module(_census)
+  _census.log_compiles(os.environ['NAVID_COMPILE_LOG'], 'tests/shard/multi_device_checks.py')
 
 F = 4
 _T = get_config('tiny')  # one block each, no Q-Former: a short compile on 8 CPU devices
