@@ -375,6 +375,71 @@ def candidate_siblings(ids_AL: np.ndarray, mask_AL: np.ndarray) -> np.ndarray:
   return out
 
 
+class CandidateLayout(NamedTuple):
+  """The answer candidates' tokens in the agent's LLM pass after the query suffix (host
+  arrays; N tokens). ids int32[N]; depth int32[N]: 1 + the token's index in its answers (its
+  position is the suffix's last + depth); cand int32[N]: the set of candidates that go
+  through the token as a bit set (bit a = candidate a; what `sequence.attention_mask` reads:
+  a token sees another of its branch whose set holds its own, and an earlier position);
+  src int32[A, L]: for token l of candidate a, the row of [the suffix's last token, tokens
+  0..N-1] whose logits predict it (0 where it needs none: masked, or fixed under `choices_only`)."""
+  ids: np.ndarray
+  depth: np.ndarray
+  cand: np.ndarray
+  src: np.ndarray
+
+
+MAX_CANDIDATES = 32  # the bits of CandidateLayout.cand (int32)
+
+
+def candidate_layout(ids_AL: np.ndarray, mask_AL: np.ndarray, share_prefix: bool = True,
+                     choices_only: bool = False) -> CandidateLayout:
+  """Which candidate tokens go through the LLM to score all A answers in one pass.
+
+  A token is fed only where some answer's next token is predicted from it (an answer's last
+  token, its eos, never is). `share_prefix`: the leading tokens all answers share ("The next
+  action is") once, not once per answer, leaving each at least one token of its own.
+  `choices_only` (exact for score mode 'trie' alone, where a token with no sibling counts 0):
+  only the tokens from which a choice of the trie is predicted, and the tokens before them,
+  each trie node once ('move forward' once for the three forward answers); at `navid_7b`
+  with the bench tokenizer 9 tokens for the 10 answers, against 54 for every token."""
+  ids, mask = np.asarray(ids_AL), np.asarray(mask_AL, bool)
+  a_n, l_n = ids.shape
+  if a_n > MAX_CANDIDATES:
+    raise ValueError(f'{a_n} answer candidates; the candidate layout holds at most {MAX_CANDIDATES} '
+                     f'(actions.max_primitives <= 10)')
+  lens = mask.sum(axis=1)
+  if (lens < 1).any() or not all(mask[a, :lens[a]].all() for a in range(a_n)):
+    raise ValueError('every candidate needs >= 1 token, its real tokens first (mask a prefix)')
+  lp = 0
+  if share_prefix:
+    while lp + 1 < lens.min() and (ids[:, lp] == ids[0, lp]).all():
+      lp += 1
+  if choices_only:
+    sib = candidate_siblings(ids, mask)
+    choice = (sib[:, :, 1] >= 0) & mask                          # token l of a has an alternative
+    fed = [int(np.nonzero(choice[a])[0].max()) if choice[a].any() else 0 for a in range(a_n)]
+  else:
+    fed = [int(n) - 1 for n in lens]                               # tokens 0..fed-1 predict the rest
+  key = lambda a, l: tuple(ids[a, :l + 1].tolist()) if (choices_only or l < lp) else (a, l)
+  index: dict = {}
+  rows: list = []                                                  # [id, depth, bits]
+  for a in range(a_n):
+    for l in range(fed[a]):
+      k = key(a, l)
+      if k not in index:
+        index[k] = len(rows)
+        rows.append([int(ids[a, l]), l + 1, 0])
+      rows[index[k]][2] |= 1 << a
+  src = np.zeros((a_n, l_n), np.int32)
+  for a in range(a_n):
+    for l in range(1, fed[a] + 1):
+      src[a, l] = 1 + index[key(a, l - 1)]
+  arr = np.asarray(rows, np.int64).reshape(-1, 3)
+  return CandidateLayout(arr[:, 0].astype(np.int32), arr[:, 1].astype(np.int32),
+                         arr[:, 2].astype(np.uint32).view(np.int32), src)
+
+
 def score_candidates(logits_ALV: jax.Array, ids_AL: jax.Array, mask_AL: jax.Array,
                      mode: str = 'sum', siblings_ALK: jax.Array | None = None) -> jax.Array:
   """Log-score of each candidate answer. Pure jnp; jit- and vmap-safe.

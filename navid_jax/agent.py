@@ -1,16 +1,17 @@
 """The incremental NaVid policy: ring-buffer history with a KV cache, batched `act()`.
 
 Axis legend: B episodes, S cache slots, L layers, K kv heads, H head dim, D width,
-V vocab, A valid actions, La answer tokens, Ls suffix tokens, Nh / Nc tokens per
+V vocab, A valid actions, La answer tokens, Ln / Lf candidate tokens fed / in all, Ls suffix tokens, Nh / Nc tokens per
 history / current frame, C history capacity (frames), M primitives per action.
 
-Cache slots (fixed layout, S = P + Ls + max(Lp + A*Lt, La) + (C+1)*Nh rounded up to 8):
+Cache slots (fixed layout, S = P + Ls + max(Lf, La) + (C+1)*Nh rounded up to 8):
   [0, P)                 prefix  <s> USER: <HIS>          (computed once at reset)
   [P, P + Ls)            the current query's suffix  </HIS> <OBS> c_t </OBS> <NAV> prompt
-  [.., + max(Lp + A*Lt, La))  answer tokens (greedy, at most La = max_answer_len) or the
-                         A answer candidates: the Lp leading tokens all of them share ("The
-                         next action is") once, then each candidate's tail of at most Lt
-                         tokens (Lp + Lt = Lc, the longest candidate, not La)
+  [.., + max(Lf, La))    answer tokens (greedy, at most La = max_answer_len) or the Ln
+                         candidate tokens that score the A answers (`actions.candidate_layout`:
+                         the leading tokens all answers share, "The next action is", once;
+                         then each answer's tokens, Ln = Lf, or with the 'trie' score only
+                         the trie nodes a choice is predicted from, each once, Ln <= Lf)
   [ring0, + (C+1)*Nh)    ring: history frame k at ring0 + (k mod (C+1))*Nh
 The slots a step uses are a prefix of the cache: the fixed regions first, then the ring,
 which fills from its front and is full only once the episode passes C+1 frames. Every LLM
@@ -103,8 +104,13 @@ class AgentConfig:
   suffix_instruction_len: int = 0
   # Candidate mode: the leading tokens every candidate answer shares ("The next action is")
   # go through the LLM once, not once per candidate (the same hidden states: the tails
-  # attend to them as to their own; at navid_7b 100 -> 64 candidate tokens per query).
+  # attend to them as to their own; at navid_7b 87 -> 51 candidate tokens per query).
   share_answer_prefix: bool = True
+  # Candidate mode with the 'trie' score: only the candidate tokens a choice of the answer
+  # trie is predicted from go through the LLM, and those before them, each trie node once
+  # (at navid_7b 54 -> 9 candidate tokens per query). Exact: that score counts a token with
+  # no alternative 0 whatever its logits. Off: every token an answer token is predicted from.
+  prune_candidates: bool = True
   # Greedy mode at temperature 0: the A candidate answers go through the LLM with the
   # suffix (as in candidate mode), and where the greedy token at every position of one of
   # them is that candidate's own token, that candidate *is* the greedy answer (the logits at
@@ -159,20 +165,21 @@ class Agent:
     self.cand_sib = jnp.asarray(actions.candidate_siblings(ids, mask))
     self.A, self.Lc = ids.shape
     self.La = cfg.max_answer_len
-    lp = 0  # shared leading tokens, leaving every candidate at least one token of its own
-    if agent_cfg.share_answer_prefix:
-      while (lp + 1 < mask.sum(axis=1).min() and (ids[:, lp] == ids[0, lp]).all()):
-        lp += 1
-    self.Lp, self.Lt = lp, lc - lp
-    self.cand_shared = jnp.asarray(ids[0, :lp])
-    self.cand_tail_ids, self.cand_tail_mask = jnp.asarray(ids[:, lp:]), jnp.asarray(mask[:, lp:])
+    # The candidate tokens of a query's LLM pass (actions.candidate_layout): only those some
+    # answer token is predicted from; with the 'trie' score only those a choice is.
+    self.prune = agent_cfg.prune_candidates and agent_cfg.decode == 'candidates' and agent_cfg.score == 'trie'
+    full = actions.candidate_layout(ids, mask, agent_cfg.share_answer_prefix, False)
+    lay = actions.candidate_layout(ids, mask, agent_cfg.share_answer_prefix, True) if self.prune else full
+    self.Ln, self.Lf = len(lay.ids), len(full.ids)
+    self.cand_tok, self.cand_depth, self.cand_set, self.cand_src = map(jnp.asarray, lay)
     self.prims = jnp.asarray(actions.primitives_table(cfg.actions))
     self.counts = jnp.asarray(actions.counts_table(cfg.actions))
     self.R = self.C + 1  # ring frames: frame t can be written while the query at t still sees t-C
     self.sfx0 = self.P
     self.ans0 = self.sfx0 + self.Ls
-    self.ring0 = self.ans0 + max(self.Lp + self.A * self.Lt, self.La)
-    # The same S in both decode modes, rounded up to a multiple of 8: the slack slots are
+    self.ring0 = self.ans0 + max(self.Lf, self.La)
+    # The same S in both decode modes and with or without pruning (the answer region holds
+    # every candidate token), rounded up to a multiple of 8: the slack slots are
     # never written, and an even cache length keeps attention on cuDNN without padding it.
     self.S = -(-(self.ring0 + self.R * self.nh) // 8) * 8
     last_pos = tp.hist_pos(agent_cfg.max_steps) + self.Ls + self.La
@@ -401,33 +408,26 @@ class Agent:
     return ok.all(-1)
 
   def _candidate_tokens(self, params, t, pos_last, need):
-    """(meta, embeddings, slots) after the suffix, [B, Lp + A*Lt]: the Lp shared leading
-    tokens (cand -1: part of the branch, seen by every candidate) and each candidate's tail
-    (cand a: it sees the branch and its own tokens), at the positions of the whole answer."""
-    b, a, lp, lt = t.shape[0], self.A, self.Lp, self.Lt
-    ids = jnp.concatenate([self.cand_shared, self.cand_tail_ids.reshape(a * lt)])
-    real = jnp.concatenate([jnp.ones((lp,), bool), self.cand_tail_mask.reshape(a * lt)])
-    k = jnp.concatenate([jnp.arange(lp), lp + jnp.tile(jnp.arange(lt), a)])
-    cand = jnp.concatenate([jnp.full((lp,), -1), jnp.repeat(jnp.arange(a), lt)])
-    n = lp + a * lt
+    """(meta, embeddings, slots) after the suffix, [B, Ln]: the candidate tokens of
+    `actions.candidate_layout`, each at its position in the answer (after the suffix's last
+    token) and with the bit set of the candidates through it as `cand` (the branch's
+    shared "The next action is" seen by all of them, a tail only by its own answers)."""
+    b, n = t.shape[0], self.Ln
     fill = lambda x: jnp.broadcast_to(x, (b, n))
-    real = fill(real[None]) & need[:, None]
-    meta = TokenMeta(fill(ids[None]), None, None, None, jnp.where(real, BRANCH, PAD), fill(t[:, None]),
-                     fill(t[:, None]), fill(cand[None]), pos_last[:, None] + 1 + k[None], None, None)
-    emb = llm.embed(params['llm'], fill(ids[None]), self.cfg.compute_dtype)
+    real = jnp.broadcast_to(need[:, None], (b, n))
+    meta = TokenMeta(fill(self.cand_tok[None]), None, None, None, jnp.where(real, BRANCH, PAD),
+                     fill(t[:, None]), fill(t[:, None]), fill(self.cand_set[None]),
+                     pos_last[:, None] + self.cand_depth[None], None, None)
+    emb = llm.embed(params['llm'], fill(self.cand_tok[None]), self.cfg.compute_dtype)
     return meta, emb, fill(self.ans0 + jnp.arange(n)[None])
 
   def _aligned(self, params, hidden_cand, logits_last):
     """f32[B,A,Lc,V]: [b, a, j] are the logits for token j of candidate a (from the position
-    before it). hidden_cand [B, Lp + A*Lt, D] as `_candidate_tokens` lays them out."""
-    b, a, lp, lt = hidden_cand.shape[0], self.A, self.Lp, self.Lt
+    before it: the suffix's last token for j = 0, else the candidate token `cand_src` names).
+    Where the layout fed no token (a token fixed under the 'trie' score, or padding) the
+    suffix's logits stand in: that score counts such a token 0 whatever its logits."""
     lg = llm.logits_from_hidden(params['llm'], self.cfg.llm, hidden_cand)
-    v = lg.shape[-1]
-    # Token j of every candidate is predicted from the position before it: the suffix's last
-    # token for j = 0, the shared tokens for j <= Lp, the candidate's own tail after that.
-    head = jnp.concatenate([logits_last[:, None], lg[:, :lp]], axis=1)             # [B, Lp+1, V]
-    tail = lg[:, lp:].reshape(b, a, lt, v)[:, :, :-1]                               # [B, A, Lt-1, V]
-    return jnp.concatenate([jnp.broadcast_to(head[:, None], (b, a, lp + 1, v)), tail], axis=2)
+    return jnp.concatenate([logits_last[:, None], lg.astype(logits_last.dtype)], axis=1)[:, self.cand_src]
 
   def _choose(self, params, hidden_cand, logits_last, key):
     """Score the A candidates (`AgentConfig.score`) and pick one: (action i32[B], scores

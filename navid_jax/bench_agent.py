@@ -3,7 +3,7 @@ length, beside a NaVid-style no-cache baseline, and batched steps/s.
 
 Axis legend: B episodes, h history frames, S cache slots, L layers, K kv heads, H head
 dim, T sequence tokens, La answer tokens (greedy's most), Lc tokens of the longest candidate
-answer, Lp of them shared by all candidates, Lt = Lc - Lp, A actions, Ls suffix tokens, Nh
+answer, Ln candidate tokens in a query's LLM pass (`actions.candidate_layout`), A actions, Ls suffix tokens, Nh
 history tokens.
 
 Latency (`--preset`, default navid_7b: EVA ViT-g/14 at 224 px + Vicuna-7B, random bf16
@@ -20,6 +20,10 @@ weights made on device), B = 1, at each history length h of `--hist`:
                   trained model's nearly always is (its answers are then exactly
                   greedy's; with random weights only its time means anything)
   (b) candidates  ours: as (a), but all A answer sentences scored in one batched pass
+                  (`AgentConfig.prune_candidates`: only the candidate tokens a choice of
+                  the answer trie is predicted from)
+  (b') candidates_all  (b) with every candidate token an answer token is predicted from
+                  fed (prune_candidates off; the same scores: the pruning's baseline)
   (c) baseline    NaVid-style: all h + 1 frames through ViT + Q-Former + pooling, the whole
                   `build_step` sequence prefilled from scratch, then the same greedy decode
                   and parser
@@ -69,7 +73,7 @@ def cache_info(ag: agent_lib.Agent, batch: int = 1) -> dict[str, Any]:
   """Slot layout and bytes of the agent's KV cache (k and v) for `batch` episodes."""
   c = ag.cfg.llm
   per_slot = c.depth * 2 * c.kv_heads * c.head_dim * jnp.dtype(ag.cfg.compute_dtype).itemsize
-  return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, Lc=ag.Lc, Lp=ag.Lp, Lt=ag.Lt, S=ag.S,
+  return dict(P=ag.P, C=ag.C, R=ag.R, Nh=ag.nh, Ls=ag.Ls, A=ag.A, La=ag.La, Lc=ag.Lc, Ln=ag.Ln, Lf=ag.Lf, S=ag.S,
               ring0=ag.ring0,
               bytes_per_slot=per_slot,
               bytes_per_episode=ag.S * per_slot, bytes=batch * ag.S * per_slot)
@@ -119,6 +123,8 @@ class _Bench:
                                            suffix_instruction_len=suffix_instruction_len)
     self.agents = {d: agent_lib.Agent(cfg, self.tok, acfg(d)) for d in ('candidates', 'greedy')}
     self.agents['greedy_in_tree'] = _InTreeAgent(cfg, self.tok, acfg('greedy'))
+    self.agents['candidates_all'] = agent_lib.Agent(cfg, self.tok, dataclasses.replace(
+        acfg('candidates'), prune_candidates=False))  # (b) with every candidate token fed
     self.step = {d: jax.jit(a.act_fn, donate_argnums=1) for d, a in self.agents.items()}
     s = cfg.vision.image_size
     self.frames = random_frames(seed + 7, (4, 1, s, s, 3))
@@ -165,7 +171,7 @@ class _Bench:
     if not bool(np.all(np.asarray(info.queried))):
       raise RuntimeError(f'timed step at t={h} did not query every episode: {np.asarray(info.queried)}')
     del box
-    if decode != 'candidates':  # did the model's greedy answer parse (be a candidate)?
+    if not decode.startswith('candidates'):  # did the model's greedy answer parse (be a candidate)?
       res['answer_valid'] = float(np.mean(~np.asarray(info.invalid)))
       res['one_pass'] = float(np.mean(np.asarray(info.one_pass)))  # answered in the candidate tree
     return res
@@ -216,14 +222,14 @@ def step_costs(bench: _Bench, peak_flops: float, bandwidth: float) -> dict[str, 
   llm_bytes = param_bytes(p['llm'])
   other_bytes = param_bytes(p) - llm_bytes
   out = {}
-  # The query is one LLM pass over [history append, suffix, (Lp shared + A*Lt candidate
-  # tokens)]; greedy then
+  # The query is one LLM pass over [history append, suffix, (Ln candidate tokens)]; greedy then
   # runs at most La - 1 one-token decode passes (none on the last token picked).
   # With greedy_tree the candidates are in the first pass too; (a') stops there.
-  cand = ag.Lp + ag.A * ag.Lt
-  modes = (('greedy', ag.La, ag.nh + ag.Ls + cand + ag.La - 1, 1 + cand + ag.La - 1),
-           ('greedy_in_tree', 1, ag.nh + ag.Ls + cand, 1 + cand),
-           ('candidates', 1, ag.nh + ag.Ls + cand, 1 + cand))
+  tree, cand = ag.Lf, ag.Ln  # greedy's tree feeds every candidate token; (b) only the trie's choices
+  modes = (('greedy', ag.La, ag.nh + ag.Ls + tree + ag.La - 1, 1 + tree + ag.La - 1),
+           ('greedy_in_tree', 1, ag.nh + ag.Ls + tree, 1 + tree),
+           ('candidates', 1, ag.nh + ag.Ls + cand, 1 + cand),
+           ('candidates_all', 1, ag.nh + ag.Ls + tree, 1 + tree))
   for mode, passes, tokens, logit_tokens in modes:
     flops = 2 * body * tokens + 2 * head * logit_tokens + vis_flops
     out[mode] = dict(llm_passes=passes, llm_tokens=tokens, flops=float(flops),
@@ -240,8 +246,8 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   ag = bench.agents['candidates']
   c = cache_info(ag)
   rows.header.update(cache=c, param_dtype=jnp.dtype(jax.tree_util.tree_leaves(bench.params)[0].dtype).name)
-  print(f'[{args.preset}] cache: S = P + Ls + max(Lp + A*Lt, La) + (C+1)*Nh, rounded up to 8 = {c["P"]} + {c["Ls"]} + '
-        f'max({c["Lp"]} + {c["A"]}*{c["Lt"]}, {c["La"]}) + {c["R"]}*{c["Nh"]} -> {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
+  print(f'[{args.preset}] cache: S = P + Ls + max(Lf, La) + (C+1)*Nh, rounded up to 8 = {c["P"]} + {c["Ls"]} + '
+        f'max({c["Lf"]}, {c["La"]}) + {c["R"]}*{c["Nh"]} -> {c["S"]} slots x {c["bytes_per_slot"] / 2**20:.3f} MiB = '
         f'{c["bytes_per_episode"] / 2**30:.3f} GiB per episode', flush=True)
   if hist[-1] > ag.C:
     print(f'warning: history {hist[-1]} > ring capacity {ag.C}: the window holds only {ag.C} frames')
@@ -255,7 +261,7 @@ def latency_section(args, cfg: NaVidConfig, rows: Recorder) -> None:
   base = dict(section='latency', preset=args.preset, batch=1, dtype=cfg.dtype)
   if getattr(args, 'parts', False):
     parts_rows(bench, base, rows, args.iters, args.warmup, getattr(args, 'profile', False))
-  ours = [m for m in ('greedy', 'greedy_in_tree', 'candidates') if m in args.modes]
+  ours = [m for m in ('greedy', 'greedy_in_tree', 'candidates', 'candidates_all') if m in args.modes]
   state = bench.reset(1) if ours else None
   done = 0
   for h in hist:
@@ -300,7 +306,7 @@ def parts_rows(bench: _Bench, base: Row, rows: Recorder, iters: int, warmup: int
   fr = bench.frames[0]
   ids, msk = instruction_arrays(cfg, bench.ins, 1)
   enc, vit = frame_encoders(cfg)
-  t = ag.nh + ag.Ls + ag.Lp + ag.A * ag.Lt
+  t = ag.nh + ag.Ls + ag.Ln
   dt = cfg.compute_dtype
   emb = jax.random.normal(bench.key, (1, t, cfg.llm.width), dt)
   pos = jnp.arange(ag.S - t, ag.S, dtype=jnp.int32)[None]
@@ -417,6 +423,9 @@ def summary(rows: list[Row], floor: dict | None) -> dict[str, float]:
   for m in ('ours_candidates', 'ours_greedy', 'ours_greedy_in_tree'):
     if get(m, hi) and get('baseline_greedy', hi):
       out[f'speedup_{m}_vs_baseline_at_{hi}'] = get('baseline_greedy', hi) / get(m, hi)
+  for h in hs:  # what pruning the candidate tokens gives (b)
+    if get('ours_candidates', h) and get('ours_candidates_all', h):
+      out[f'speedup_pruned_candidates_at_{h}'] = get('ours_candidates_all', h) / get('ours_candidates', h)
   if floor and get('ours_candidates', hi):
     out[f'ours_candidates_over_floor_at_{hi}'] = get('ours_candidates', hi) / floor['floor_ms']
   return out
@@ -444,7 +453,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
   ap.add_argument('--hist', type=int, nargs='*', default=[10, 100, 300],
                   help='history lengths in frames (empty: skip the latency section)')
   ap.add_argument('--modes', nargs='+', default=['greedy', 'greedy_in_tree', 'candidates', 'baseline'],
-                  choices=['greedy', 'greedy_in_tree', 'candidates', 'baseline'])
+                  choices=['greedy', 'greedy_in_tree', 'candidates', 'candidates_all', 'baseline'])
   ap.add_argument('--throughput-preset', default='small' if on_gpu else 'tiny',
                   help='preset of the steps/s rows (default: small on a GPU, tiny elsewhere)')
   ap.add_argument('--throughput-dtype', default='bfloat16' if on_gpu else None,

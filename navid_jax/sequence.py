@@ -21,8 +21,11 @@ Mask rules (always also pos_k <= pos_q and both tokens real):
   - every token sees the prefix;
   - a history token of frame k sees history frames j with k - C < j <= k;
   - a branch token at frame t sees history frames j with t - C <= j < t, and the tokens of
-    its own branch; answer candidates (`cand` >= 0) see the shared branch tokens
-    (`cand` = -1) and their own candidate only.
+    its own branch whose `cand` holds its own: `cand` is a bit set of answer candidates
+    (-1, every bit, for all tokens but the agent's candidate tokens), so the branch's
+    shared tokens are seen by every candidate token and a candidate token (the set of the
+    candidates that go through it, `actions.candidate_layout`) sees only the candidate
+    tokens before it on its own answers' path.
 A packed trajectory is prefix + every history frame once + one branch per query step.
 """
 from __future__ import annotations
@@ -63,7 +66,7 @@ class TokenMeta(NamedTuple):
   kind: np.ndarray       # PAD / PREFIX / HIST / BRANCH
   frame: np.ndarray      # HIST: its frame; BRANCH: the branch's current frame; else 0
   branch: np.ndarray     # branch id within the sequence (BRANCH only), else -1
-  cand: np.ndarray       # answer-candidate id, -1 when shared / not a candidate
+  cand: np.ndarray       # bit set of answer candidates; -1 (all) but on the agent's candidate tokens
   pos: np.ndarray        # RoPE position
   target: np.ndarray     # next-token target id for the loss, -1 where no loss
   loss_w: np.ndarray     # float32 weight: 1 / (answer length) on answer-predicting tokens
@@ -271,9 +274,8 @@ def attention_mask(q: TokenMeta, k: TokenMeta, capacity: int) -> jax.Array:
   see_prefix = k_kind == PREFIX
   hist_hist = (q_kind == HIST) & (k_kind == HIST) & (k_frame <= q_frame) & (k_frame > q_frame - capacity)
   branch_hist = (q_kind == BRANCH) & (k_kind == HIST) & (k_frame < q_frame) & (k_frame >= q_frame - capacity)
-  k_cand = kj(k.cand)
   same_branch = ((q_kind == BRANCH) & (k_kind == BRANCH) & (qi(q.branch) == kj(k.branch))
-                 & ((k_cand == -1) | (k_cand == qi(q.cand))))
+                 & ((qi(q.cand) & ~kj(k.cand)) == 0))
   return real & (see_prefix | hist_hist | branch_hist | same_branch)
 
 

@@ -110,9 +110,11 @@ def test_candidate_scores_equal_from_scratch(setup):
   """The agent's candidate scores (Info.scores, its default 'trie' score; the shared answer
   prefix "The next action is" computed once for all candidates) equal those of per-candidate
   logits computed without cache, one full sequence per candidate; the choice is their argmax,
-  and also the argmax of the from-scratch log-likelihoods ('sum')."""
+  and also the argmax of the from-scratch log-likelihoods ('sum'). The default pruned layout
+  (only the tokens a choice of the answer trie is predicted from) gives the scores of the
+  layout that feeds every candidate token, and an agent scoring 'sum' those sums."""
   tok, cfg, params, ag, instr, frames, forced = setup
-  assert ag.Lp >= 4 and ag.Lp + ag.Lt == ag.Lc and ag.ring0 == ag.ans0 + max(ag.Lp + ag.A * ag.Lt, ag.La)
+  assert ag.prune and ag.Ln < ag.Lf and ag.ring0 == ag.ans0 + max(ag.Lf, ag.La)
   assert 0 <= ag.S - (ag.ring0 + ag.R * ag.nh) < 8 and ag.S % 8 == 0
   st = ag.reset(params, instr[:1])
   st, _, info = ag.act(params, st, frames[:1, 0], jax.random.key(0))
@@ -130,9 +132,19 @@ def test_candidate_scores_equal_from_scratch(setup):
   ref = actions.score_candidates(jnp.asarray(np.stack(aligned)), ag.cand_ids, ag.cand_mask, 'trie', ag.cand_sib)
   np.testing.assert_allclose(info.scores[0], ref, atol=1e-4)
   assert int(info.action[0]) == int(np.argmax(ref)) == int(np.argmax(sums))
-  flat = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, share_answer_prefix=False))
-  assert (flat.Lp, flat.Lt) == (0, ag.Lc) and flat.ring0 - flat.ans0 == max(ag.A * ag.Lc, ag.La)
-  assert 0 <= flat.S - flat.ring0 - flat.R * flat.nh < 8
+  lens = np.asarray(ag.cand_mask).sum(1)
+  for kw in (dict(prune_candidates=False), dict(prune_candidates=False, share_answer_prefix=False),
+             dict(share_answer_prefix=False)):
+    other = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, **kw))
+    assert other.S == ag.S if kw.get('share_answer_prefix', True) else other.S > ag.S
+    _, _, got = other.act(params, other.reset(params, instr[:1]), frames[:1, 0], jax.random.key(0))
+    np.testing.assert_allclose(got.scores, info.scores, atol=1e-4)
+    if not kw.get('share_answer_prefix', True) and not other.prune:
+      assert other.Ln == other.Lf == int((lens - 1).sum())  # every token but each answer's last
+  sums_agent = agent_lib.Agent(cfg, tok, agent_lib.AgentConfig(max_steps=60, score='sum'))
+  assert not sums_agent.prune and sums_agent.Ln == ag.Lf
+  _, _, got = sums_agent.act(params, sums_agent.reset(params, instr[:1]), frames[:1, 0], jax.random.key(0))
+  np.testing.assert_allclose(got.scores[0], sums, atol=1e-3)
 
 
 def test_stop_bias_moves_the_choice_not_the_scores(setup):

@@ -19,7 +19,9 @@ def result(tmp_path_factory):
   """One run: latency at h = 3 (all three modes), throughput at B = 1 (shares the latency
   section's compiled step), 2-step scans."""
   out = tmp_path_factory.mktemp('bench') / 'bench_agent.json'
-  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--parts', '--profile', '--out', str(out)])
+  res = bench_agent.main(FLAGS + ['--hist', '3', '--batches', '1', '--scan-steps', '2', '--parts', '--profile',
+                                  '--modes', 'greedy', 'greedy_in_tree', 'candidates', 'candidates_all', 'baseline',
+                                  '--out', str(out)])
   (bench,) = bench_agent._BENCHES.values()  # the run's model and compiled steps
   return res, json.loads(out.read_text()), bench
 
@@ -37,7 +39,8 @@ def test_every_configuration_timed(result):
     assert k['busy_us_per_iter'] > 0 and k['kernels'], r['mode']
     us = [x['us_per_iter'] for x in k['kernels']]
     assert us == sorted(us, reverse=True) and 0 < sum(x['share'] for x in k['kernels']) <= 1.0001
-  assert lat == {('ours_greedy', 3), ('ours_greedy_in_tree', 3), ('ours_candidates', 3), ('baseline_greedy', 3)}
+  assert lat == {('ours_greedy', 3), ('ours_greedy_in_tree', 3), ('ours_candidates', 3), ('ours_candidates_all', 3),
+                 ('baseline_greedy', 3)}
   # Random weights: greedy's answer is free text (the fallback decoded it), and the
   # in-tree row, with the fallback off, has no valid answer.
   valid = {r['mode']: r['answer_valid'] for r in rows if 'answer_valid' in r}
@@ -52,13 +55,14 @@ def test_every_configuration_timed(result):
   assert saved['device'] == res['device'] and saved['device'].startswith(jax.devices()[0].platform)
   assert saved['summary']['ours_candidates_ms_at_3'] == next(
       r['ms_median'] for r in rows if r['mode'] == 'ours_candidates')
+  assert saved['summary']['speedup_pruned_candidates_at_3'] > 0
 
 
 def test_cache_and_floor_recorded(result):
   _, saved, _ = result
   c = saved['cache']
-  assert 0 <= c['S'] - (c['P'] + c['R'] * c['Nh'] + c['Ls'] + max(c['Lp'] + c['A'] * c['Lt'], c['La'])) < 8 and c['R'] == c['C'] + 1
-  assert c['Lc'] < c['La'] and c['Lp'] + c['Lt'] == c['Lc'] and c['Lp'] >= 4  # trimmed; "The next action is" shared
+  assert 0 <= c['S'] - (c['P'] + c['R'] * c['Nh'] + c['Ls'] + max(c['Lf'], c['La'])) < 8 and c['R'] == c['C'] + 1
+  assert c['Lc'] < c['La'] and c['Ln'] < c['Lf'] < c['A'] * c['Lc']  # trimmed; shared prefix; pruned
   cfg = PRESETS['tiny'].llm
   assert c['bytes_per_slot'] == cfg.depth * 2 * cfg.kv_heads * cfg.head_dim * 4  # fp32 tiny
   f = saved['floor']
@@ -68,18 +72,20 @@ def test_cache_and_floor_recorded(result):
   assert f['ours']['candidates']['llm_passes'] == 1  # append + suffix + candidates in one pass
   assert f['ours']['greedy']['llm_passes'] == c['La']  # that pass + at most La - 1 decode steps
   assert f['ours']['greedy_in_tree']['llm_passes'] == 1
-  assert f['ours']['greedy_in_tree']['llm_tokens'] == f['ours']['candidates']['llm_tokens']
+  assert f['ours']['greedy_in_tree']['llm_tokens'] == f['ours']['candidates_all']['llm_tokens']
+  assert f['ours']['candidates_all']['llm_tokens'] - f['ours']['candidates']['llm_tokens'] == c['Lf'] - c['Ln']
 
 
 def test_summary_figures():
   rows = [dict(section='latency', mode=m, hist=h, ms_median=v) for m, h, v in (
       ('ours_candidates', 10, 10.0), ('ours_candidates', 300, 12.0), ('baseline_greedy', 10, 50.0),
-      ('baseline_greedy', 300, 600.0), ('ours_greedy', 300, 30.0))]
+      ('baseline_greedy', 300, 600.0), ('ours_greedy', 300, 30.0), ('ours_candidates_all', 300, 15.0))]
   s = bench_agent.summary(rows, {'floor_ms': 5.0})
   assert s['ours_candidates_growth_10_to_300'] == pytest.approx(1.2)
   assert s['speedup_ours_candidates_vs_baseline_at_300'] == pytest.approx(50.0)
   assert s['speedup_ours_greedy_vs_baseline_at_300'] == pytest.approx(20.0)
   assert s['ours_candidates_over_floor_at_300'] == pytest.approx(2.4)
+  assert s['speedup_pruned_candidates_at_300'] == pytest.approx(1.25) and 'speedup_pruned_candidates_at_10' not in s
   assert 'ours_greedy_growth_10_to_300' not in s  # no (a) at 10
 
 

@@ -100,3 +100,63 @@ def test_bad_modes_raise(cands):
     A.score_candidates(lg, ids, mask, 'best')
   with pytest.raises(ValueError, match='score'):
     agent_lib.AgentConfig(score='best')
+
+
+# ------------------------------------------------------------ candidate layout (the agent's pass)
+
+def test_candidate_layout_hand_made():
+  """Three answers '1 2 9', '1 3 4 9', '1 3 5 9': every token but each answer's last, the
+  shared '1' once; with choices_only the trie nodes a choice is predicted from ('1' for 2/3,
+  '1 3' for 4/5), each once, with the bit set of the answers through it."""
+  ids = np.array([[1, 2, 9, 0], [1, 3, 4, 9], [1, 3, 5, 9]], np.int32)
+  mask = ids > 0
+  full = A.candidate_layout(ids, mask, share_prefix=True)
+  assert full.ids.tolist() == [1, 2, 3, 4, 3, 5] and full.depth.tolist() == [1, 2, 2, 3, 2, 3]
+  assert full.cand.tolist() == [0b111, 0b001, 0b010, 0b010, 0b100, 0b100]
+  assert full.src.tolist() == [[0, 1, 2, 0], [0, 1, 3, 4], [0, 1, 5, 6]]
+  flat = A.candidate_layout(ids, mask, share_prefix=False)
+  assert len(flat.ids) == int((mask.sum(1) - 1).sum()) == 8
+  pruned = A.candidate_layout(ids, mask, choices_only=True)
+  assert pruned.ids.tolist() == [1, 3] and pruned.depth.tolist() == [1, 2]
+  assert pruned.cand.tolist() == [0b111, 0b110]
+  assert pruned.src.tolist() == [[0, 1, 0, 0], [0, 1, 2, 0], [0, 1, 2, 0]]
+  with pytest.raises(ValueError, match='33 answer candidates'):
+    A.candidate_layout(np.ones((33, 2), np.int32), np.ones((33, 2), bool))
+
+
+def test_candidate_layout_masks_and_scores(cands):
+  """On the real answers: under sequence.attention_mask each layout token sees exactly the
+  tokens before it on its own answers' path (its prefix in the trie), and logits gathered
+  through `src` from per-prefix logits give the 'trie' scores of the full aligned logits,
+  pruned or not (the 'sum' scores too, where every token is fed)."""
+  from navid_jax import sequence
+  tok, ids, mask, sib = cands
+  lens = mask.sum(1)
+  lg = _prefix_logits(ids, mask, tok.vocab_size, seed=3)
+  ref = {m: np.asarray(A.score_candidates(jnp.asarray(lg), ids, mask, m, sib)) for m in ('trie', 'sum')}
+  for share, choices in ((True, False), (False, False), (True, True)):
+    lay = A.candidate_layout(ids, mask, share, choices)
+    n = len(lay.ids)
+    # the prefix (token ids up to and including it) each layout token stands for
+    pre = [None] * n
+    for a in range(ids.shape[0]):
+      for l in range(1, lens[a]):
+        if lay.src[a, l]:
+          pre[lay.src[a, l] - 1] = tuple(ids[a, :l])
+    assert all(p is not None and p[-1] == i and len(p) == d for p, i, d in zip(pre, lay.ids, lay.depth))
+    meta = sequence.TokenMeta(None, None, None, None, np.full((n,), sequence.BRANCH), np.zeros(n, np.int32),
+                              np.zeros(n, np.int32), lay.cand, lay.depth, None, None)
+    got = np.asarray(sequence.attention_mask(meta, meta, 4))
+    through = lambda j: {a for a in range(ids.shape[0]) if (int(lay.cand[j]) >> a) & 1}
+    for q in range(n):
+      for k in range(n):
+        want = pre[k] == pre[q][:len(pre[k])] and through(q) <= through(k)
+        assert got[q, k] == want, (share, choices, q, k)
+    # rows: [the suffix's last token's logits (those of the empty prefix), each layout token's]
+    rows = np.stack([lg[0, 0]] + [lg[[a for a in range(ids.shape[0]) if tuple(ids[a, :len(p)]) == p][0], len(p)]
+                                  for p in pre])
+    aligned = rows[lay.src]
+    modes = ('trie',) if choices else ('trie', 'sum')
+    for m in modes:
+      np.testing.assert_allclose(np.asarray(A.score_candidates(jnp.asarray(aligned), ids, mask, m, sib)), ref[m],
+                                 rtol=1e-5, atol=1e-5)
