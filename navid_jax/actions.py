@@ -402,7 +402,7 @@ def candidate_layout(ids_AL: np.ndarray, mask_AL: np.ndarray, share_prefix: bool
   `choices_only` (exact for score mode 'trie' alone, where a token with no sibling counts 0):
   only the tokens from which a choice of the trie is predicted, and the tokens before them,
   each trie node once ('move forward' once for the three forward answers); at `navid_7b`
-  with the bench tokenizer 9 tokens for the 10 answers, against 54 for every token."""
+  with the bench tokenizer 9 tokens for the 10 answers, against 51 for every token."""
   ids, mask = np.asarray(ids_AL), np.asarray(mask_AL, bool)
   a_n, l_n = ids.shape
   if a_n > MAX_CANDIDATES:

@@ -108,7 +108,7 @@ class AgentConfig:
   share_answer_prefix: bool = True
   # Candidate mode with the 'trie' score: only the candidate tokens a choice of the answer
   # trie is predicted from go through the LLM, and those before them, each trie node once
-  # (at navid_7b 54 -> 9 candidate tokens per query). Exact: that score counts a token with
+  # (at navid_7b 51 -> 9 candidate tokens per query). Exact: that score counts a token with
   # no alternative 0 whatever its logits. Off: every token an answer token is predicted from.
   prune_candidates: bool = True
   # Greedy mode at temperature 0: the A candidate answers go through the LLM with the
