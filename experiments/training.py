@@ -361,8 +361,10 @@ def mirror_trajectory(traj: dict, acfg) -> dict:
   out['instruction'] = instructions.mirror_text(traj['instruction'])
   if traj.get('qa'):
     out['qa'] = [(instructions.mirror_text(q), instructions.mirror_text(a)) for q, a in traj['qa']]
-  if traj.get('clauses'):
-    out['clauses'] = [instructions.mirror_text(c) for c in traj['clauses']]
+  clauses = traj.get('clauses')
+  if clauses:  # the dataset's form: one '\n'-joined string (split where used)
+    out['clauses'] = (instructions.mirror_text(clauses) if isinstance(clauses, str)
+                      else [instructions.mirror_text(c) for c in clauses])
   out.pop('instr_ids', None)  # ids of the unmirrored text: re-encoded from 'instruction' where used
   out.pop('instr_len', None)
   return out

@@ -27,13 +27,13 @@ def test_mirrored_trajectory_swaps_sides_and_flips_frames():
   traj = dict(frames=rng.integers(0, 256, (3, 4, 5, 3), dtype=np.uint8),
               primitives=np.array([2, 1, 3], np.int32), action=np.array([5, -1, 9], np.int32),
               length=3, instruction='Turn left, then keep the sofa on your right.',
-              qa=[('Is the lamp on your left?', 'yes, on the left')], clauses=['turn left', 'stop'],
+              qa=[('Is the lamp on your left?', 'yes, on the left')], clauses='turn left\nstop',
               instr_ids=np.array([1, 2]), instr_len=2, leg=np.array([0, 0, 1]))
   m = training.mirror_trajectory(traj, acfg)
   np.testing.assert_array_equal(m['frames'], traj['frames'][:, :, ::-1])
   assert list(m['primitives']) == [3, 1, 2] and list(m['action']) == [8, -1, 6]
   assert m['instruction'] == 'Turn right, then keep the sofa on your left.'
-  assert m['qa'] == [('Is the lamp on your right?', 'yes, on the right')] and m['clauses'] == ['turn right', 'stop']
+  assert m['qa'] == [('Is the lamp on your right?', 'yes, on the right')] and m['clauses'] == 'turn right\nstop'  # the dataset's '\n'-joined form kept
   assert 'instr_ids' not in m and list(m['leg']) == [0, 0, 1] and m['length'] == 3
   back = training.mirror_trajectory(m, acfg)
   np.testing.assert_array_equal(back['frames'], traj['frames'])
