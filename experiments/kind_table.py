@@ -10,8 +10,15 @@ Beside it, `pipeline.expert_agreement`'s summary (`agree`, `agree_kind`, `agree_
 `agree_turn_other_side`, ...) for both rollouts. A model that cannot tell left from right in
 its frames answers a left label with right about as often as with left.
 
+With `--mirror` the policy sees the mirrored world (`MirroredView`): every frame flipped
+left-right, the instruction's sides swapped, its answers mapped back (left <-> right) before
+they act; the expert's labels stay the real world's. A policy that reads the side from the
+geometry gives the same table mirrored or not; one that has learned a handedness of the
+generator's houses turns the wrong way in the mirror (its same-side share falls below the
+other side's).
+
   python -m experiments.kind_table --run-dir RUN --checkpoint latest --split val_unseen \\
-      --episodes 128 [--preset tiny] [--out FILE.json]
+      --episodes 128 [--preset tiny] [--mirror] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -20,15 +27,41 @@ import json
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments import enable_compile_cache, pipeline, run_dirs, training
 from navid_jax import actions, data
+from navid_jax import agent as agent_lib
 from navid_jax.config import ActionConfig
 from sim import episodes as ep_lib
+from sim import instructions
 
 KINDS = (actions.STOP, actions.FORWARD, actions.LEFT, actions.RIGHT)
 WHO = (('expert', 1.0), ('agent', 0.0))
+
+
+class MirroredView(agent_lib.Agent):
+  """`base`'s policy in the mirrored world: act() flips each frame left-right before the
+  policy sees it, maps a forced (expert) action into the mirror and the policy's primitive,
+  action and scores back out of it (left <-> right, counts kept). The instruction is the
+  caller's to mirror (`instructions.mirror_text`). Its state is the policy's own, in the
+  mirror: the queue and the previous primitive are mirrored-world primitives."""
+
+  def __init__(self, base: agent_lib.Agent):
+    super().__init__(base.cfg, base.tok, base.acfg)
+    self.mtab = jnp.asarray(actions.mirror_table(base.cfg.actions))
+
+  def _mirror_index(self, a):
+    return jnp.where(a >= 0, self.mtab[jnp.clip(a, 0, self.A - 1)], a)
+
+  def act_fn(self, params, state, frame_BHW3, key, forced_action=None):
+    if forced_action is not None:
+      forced_action = self._mirror_index(forced_action)
+    state, prim, info = super().act_fn(params, state, jnp.flip(frame_BHW3, axis=2), key, forced_action)
+    prim = jnp.where(prim == actions.LEFT, actions.RIGHT, jnp.where(prim == actions.RIGHT, actions.LEFT, prim))
+    info = info._replace(action=self._mirror_index(info.action), scores=info.scores[:, self.mtab])
+    return state, prim, info
 
 
 def kind_table(labels: np.ndarray, answers: np.ndarray, acfg: ActionConfig) -> dict:
@@ -63,6 +96,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--preset', default=None, choices=sorted(training.SIM_PRESET),
                  help="sim preset (default: the one that renders the model's frame size)")
   p.add_argument('--seed', type=int, default=0, help='episode sampling and the rollouts\' key')
+  p.add_argument('--mirror', action='store_true',
+                 help='the policy sees the mirrored world (frames flipped, sides swapped; MirroredView)')
   p.add_argument('--out', default=None, help='write the tables and summaries as JSON here')
   a = p.parse_args(argv)
   if a.episodes < 1:
@@ -74,14 +109,19 @@ def run(a: argparse.Namespace, log=print) -> dict:
   policy, scfg = run_dirs.load_agent(a.run_dir, a.checkpoint, a.preset)
   ag, acfg = policy.agent, policy.agent.cfg.actions
   w = pipeline.worlds(a.split, list(range(a.episodes)), scfg, a.seed)
-  res = dict(policy=policy.name, source=policy.source, split=a.split, episodes=a.episodes, seed=a.seed)
+  view = ''
+  if a.mirror:
+    ag, view = MirroredView(ag), ', mirrored view'
+    w = w._replace(texts=[instructions.mirror_text(t) for t in w.texts])
+  res = dict(policy=policy.name, source=policy.source, split=a.split, episodes=a.episodes, seed=a.seed,
+             mirror=bool(a.mirror))
   for who, beta in WHO:
     roll = pipeline.rollout_agent(ag, policy.params, w, scfg, jax.random.key(a.seed), beta=beta,
                                   keep_frames=False)
     q = np.asarray(roll['queried'], bool)
     table = kind_table(np.asarray(roll['labels'])[q], np.asarray(roll['model_actions'])[q], acfg)
     res[who] = dict(table=table, summary=pipeline.expert_agreement(roll, acfg))
-    log(format_table(f'{policy.name} on {a.split} ({a.episodes} episodes), the {who} driving', table))
+    log(format_table(f'{policy.name} on {a.split} ({a.episodes} episodes{view}), the {who} driving', table))
     s = res[who]['summary']
     log(f'  agree {s["agree"]:.3f}  agree_kind {s["agree_kind"]:.3f}  turn: same side '
         f'{s["agree_turn_side"]:.3f}, other side {s["agree_turn_other_side"]:.3f} '
