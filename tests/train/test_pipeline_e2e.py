@@ -592,6 +592,29 @@ def test_kind_table_of_a_trained_run(runs, tmp_path, capsys):
     kind_table.main(['--run-dir', str(b), '--episodes', '0'])
 
 
+def test_row_loss_of_a_trained_run(runs, tmp_path, capsys):
+  """`python -m experiments.row_loss` on run B: the same stored rows as they are and mirrored
+  (the same answer tokens in both), finite losses, the side tokens named by the answers
+  'turn left' / 'turn right'; bad arguments are named."""
+  from experiments import row_loss
+  _, b, _, _, _ = runs
+  out = tmp_path / 'rows.json'
+  assert row_loss.main(['--run-dir', str(b), '--checkpoint', '4', '--rows', '2', '--batch', '1', '--out', str(out)]) == 0
+  res = json.loads(out.read_text())
+  assert 'mirrored: answer tokens CE' in capsys.readouterr().out
+  real, mir = res['real'], res['mirrored']
+  assert real['answer_tokens'] == mir['answer_tokens'] > 0 and real['side_tokens'] == mir['side_tokens']
+  assert all(np.isfinite(r['answer_ce']) and 0 <= r['answer_acc'] <= 1 for r in (real, mir))
+  tok = train_state.load_tokenizer(b, 4)
+  assert [tok.decode([t]).strip() for t in res['side_tokens']] == ['left', 'right']
+  with pytest.raises(ValueError, match='--rows 99'):
+    row_loss.main(['--run-dir', str(b), '--checkpoint', '4', '--rows', '99'])
+  with pytest.raises(SystemExit):
+    row_loss.main(['--run-dir', str(b), '--rows', '0'])
+  with pytest.raises(SystemExit, match='error: .*'):
+    row_loss.main(['--run-dir', str(tmp_path / 'nothing')])
+
+
 def test_mirror_prob_mirrors_the_rows_of_a_batch(runs):
   """run.mirror_prob=1: every row of a batch is its trajectory mirrored (frames flipped, the
   answers of the swapped labels); 0 (the default) draws nothing, so earlier runs replay."""
