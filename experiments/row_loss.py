@@ -10,6 +10,10 @@ argmax accuracy over all answer tokens, and over the *side* tokens alone (the to
 left or right in a turn answer). A model that reads the side has side-token CE well under
 ln 2 = 0.693; one that holds both sides at even odds sits at ln 2. A model that treats the
 mirrored world as the real one (mirror-equivariant) has about the same figures in both.
+Three more views take the rows apart, the labels kept: `frames` (only the frames flipped),
+`text` (only the instruction's sides swapped) and `prev` (only the previous primitives the
+model is shown swapped). Where the model reads the side from an input, contradicting that
+input alone raises the side token's loss.
 
   python -m experiments.row_loss --run-dir RUN --checkpoint latest [--preset tiny] \\
       [--rows 64] [--batch 8] [--set run.max_branches=12 ...] [--out FILE.json]
@@ -39,6 +43,32 @@ def side_tokens(ag) -> list[int]:
   n = min(mask[left].sum(), mask[right].sum())
   j = next(j for j in range(n) if ids[left, j] != ids[right, j])
   return [int(ids[left, j]), int(ids[right, j])]
+
+
+VIEWS = ('real', 'mirrored', 'frames', 'text', 'prev')
+
+
+def view_of(traj: dict, view: str, acfg) -> dict:
+  """The stored trajectory as `view` shows it: 'real' as stored; 'mirrored' all of it
+  (`training.mirror_trajectory`); 'frames' only its frames flipped left-right; 'text' only its
+  instruction's sides swapped; 'prev' only its executed primitives swapped, which the model
+  sees as each frame's previous primitive (`model.prev_action`) (the labels kept in all three)."""
+  if view == 'real':
+    return traj
+  if view == 'mirrored':
+    return training.mirror_trajectory(traj, acfg)
+  mir = training.mirror_trajectory(traj, acfg)
+  out = dict(traj)
+  if view == 'frames':
+    out['frames'] = mir['frames']
+  elif view == 'text':
+    out['instruction'] = mir['instruction']
+    out.pop('instr_ids', None), out.pop('instr_len', None)
+  elif view == 'prev':
+    out['primitives'] = mir['primitives']
+  else:
+    raise ValueError(f'view {view!r} unknown; expected one of {VIEWS}')
+  return out
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -91,14 +121,13 @@ def run(a: argparse.Namespace, log=print) -> dict:
   side = side_tokens(ag)
   stats = _stats_fn(ag.cfg)
   res = dict(policy=policy.name, source=policy.source, rows=a.rows, side_tokens=side)
-  for view in ('real', 'mirrored'):
+  for view in VIEWS:
     ce_all, ok_all, ce_side, ok_side = [], [], [], []
     for s in range(0, a.rows, a.batch):
       rows = []
       for i in range(s, min(s + a.batch, a.rows)):
         traj = ds.trajectory(i)
-        if view == 'mirrored':
-          traj = training.mirror_trajectory(traj, ag.cfg.actions)
+        traj = view_of(traj, view, ag.cfg.actions)
         rng = np.random.default_rng([job.train.seed, i])  # the same branches in both views
         ins, br = training.traj_branches(job, ag.tok, ag.tp, traj, rng, None, answers)
         rows.append((traj, ins, br))

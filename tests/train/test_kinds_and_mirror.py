@@ -2,6 +2,7 @@
 `experiments.training.mirror_trajectory` (the run-directory tests of both are in
 test_pipeline_e2e.py, beside its trained runs)."""
 import numpy as np
+import pytest
 
 from experiments import training
 from navid_jax import actions
@@ -38,3 +39,27 @@ def test_mirrored_trajectory_swaps_sides_and_flips_frames():
   back = training.mirror_trajectory(m, acfg)
   np.testing.assert_array_equal(back['frames'], traj['frames'])
   assert list(back['action']) == list(traj['action']) and back['instruction'] == traj['instruction']
+
+
+def test_row_loss_views_take_the_mirror_apart():
+  """experiments.row_loss.view_of: 'frames' flips only the frames, 'text' swaps only the
+  instruction's sides; labels and primitives stay the stored ones in both."""
+  from experiments import row_loss
+  acfg = ActionConfig()
+  rng = np.random.default_rng(1)
+  traj = dict(frames=rng.integers(0, 256, (2, 4, 5, 3), dtype=np.uint8), primitives=np.array([2, 3], np.int32),
+              action=np.array([5, 8], np.int32), length=2, instruction='Turn left here.',
+              instr_ids=np.array([1]), instr_len=1)
+  assert row_loss.view_of(traj, 'real', acfg) is traj
+  f = row_loss.view_of(traj, 'frames', acfg)
+  np.testing.assert_array_equal(f['frames'], traj['frames'][:, :, ::-1])
+  assert f['instruction'] == traj['instruction'] and list(f['action']) == [5, 8] and 'instr_ids' in f
+  t = row_loss.view_of(traj, 'text', acfg)
+  np.testing.assert_array_equal(t['frames'], traj['frames'])
+  assert t['instruction'] == 'Turn right here.' and list(t['primitives']) == [2, 3] and 'instr_ids' not in t
+  p = row_loss.view_of(traj, 'prev', acfg)
+  assert list(p['primitives']) == [3, 2] and list(p['action']) == [5, 8] and p['instruction'] == traj['instruction']
+  m = row_loss.view_of(traj, 'mirrored', acfg)
+  assert list(m['action']) == [8, 5] and m['instruction'] == 'Turn right here.'
+  with pytest.raises(ValueError, match="'flipped'"):
+    row_loss.view_of(traj, 'flipped', acfg)

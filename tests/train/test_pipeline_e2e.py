@@ -604,6 +604,7 @@ def test_row_loss_of_a_trained_run(runs, tmp_path, capsys):
   assert 'mirrored: answer tokens CE' in capsys.readouterr().out
   real, mir = res['real'], res['mirrored']
   assert real['answer_tokens'] == mir['answer_tokens'] > 0 and real['side_tokens'] == mir['side_tokens']
+  assert all(res[v]['answer_tokens'] == real['answer_tokens'] for v in ('frames', 'text', 'prev'))
   assert all(np.isfinite(r['answer_ce']) and 0 <= r['answer_acc'] <= 1 for r in (real, mir))
   tok = train_state.load_tokenizer(b, 4)
   assert [tok.decode([t]).strip() for t in res['side_tokens']] == ['left', 'right']
