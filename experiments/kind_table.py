@@ -23,15 +23,14 @@ other side's).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import enable_compile_cache, pipeline, run_dirs, training
-from navid_jax import actions, data
+from experiments import run_tool, pipeline, run_dirs, training
+from navid_jax import actions
 from navid_jax import agent as agent_lib
 from navid_jax.config import ActionConfig
 from sim import episodes as ep_lib
@@ -130,16 +129,7 @@ def run(a: argparse.Namespace, log=print) -> dict:
 
 
 def main(argv: list[str]) -> int:
-  a = parse(argv)
-  enable_compile_cache()
-  try:
-    res = run(a)
-  except FileNotFoundError as e:
-    raise SystemExit(f'error: {e}') from None
-  if a.out:
-    data.write_json_atomic(a.out, res, indent=1)
-    print(f'wrote {a.out}')
-  return 0
+  return run_tool(parse, run, argv)
 
 
 if __name__ == '__main__':

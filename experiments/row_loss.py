@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import enable_compile_cache, run_dirs, training
+from experiments import run_tool, run_dirs, training
 from navid_jax import actions, data, llm, model
 from navid_jax.config import override
 
@@ -148,16 +148,7 @@ def run(a: argparse.Namespace, log=print) -> dict:
 
 
 def main(argv: list[str]) -> int:
-  a = parse(argv)
-  enable_compile_cache()
-  try:
-    res = run(a)
-  except FileNotFoundError as e:
-    raise SystemExit(f'error: {e}') from None
-  if a.out:
-    data.write_json_atomic(a.out, res, indent=1)
-    print(f'wrote {a.out}')
-  return 0
+  return run_tool(parse, run, argv)
 
 
 if __name__ == '__main__':
