@@ -632,3 +632,23 @@ def test_mirror_prob_mirrors_the_rows_of_a_batch(runs):
     assert list(np.asarray(b1.instr_ids[j])[np.asarray(b1.instr_mask[j])]) == list(ids)
   assert any(instructions.mirror_text(ds.trajectory(j)['instruction']) != ds.trajectory(j)['instruction']
              for j in (0, 1))  # the check above sees a change
+
+
+def test_side_probe_reads_a_checkpoints_frame_tokens(runs):
+  """side_probe --features: the checkpoint's current-frame grid tokens at the LLM input, with no
+  instruction-queried token and the episode-start previous primitive, for any instruction."""
+  from experiments import side_probe
+  _, b, _, _, _ = runs
+  cfg = training.make_job('tiny', str(b)).model
+  fr = data.Dataset(os.path.join(b, 'data')).trajectory(0)['frames'][:5]
+  feat = side_probe.checkpoint_features(str(b), 4, fr, batch=4)  # two chunks, the last padded
+  from experiments import run_dirs
+  pol, _ = run_dirs.load_agent(str(b), 4)
+  L = pol.agent.cfg.max_instruction_len
+  ids = np.tile(np.arange(L, dtype=np.int32) + 7, (5, 1))  # another instruction: no effect
+  _, cur = model.encode_frames(pol.params, pol.agent.cfg, fr, ids, np.ones((5, L), bool), np.full(5, -1))
+  skip = int(pol.agent.cfg.use_context_token)
+  assert feat.shape == (5, (cur.shape[1] - skip) * cur.shape[2]) and cfg.current_grid ** 2 == cur.shape[1] - skip
+  np.testing.assert_allclose(feat, np.asarray(cur[:, skip:], np.float32).reshape(5, -1), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match='do not fit'):
+    side_probe.checkpoint_features(str(b), 4, np.zeros((2, 8, 8, 3), np.uint8))
