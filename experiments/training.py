@@ -408,7 +408,7 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
   without them, none is."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
-  metas, frames, prev = [], [], []
+  metas, frames, prev, kinds = [], [], [], []
   for j, (traj, _, br) in enumerate(rows):
     metas.append(row_pack(job, tp, br, None if rngs is None else rngs[j]))
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
@@ -421,12 +421,19 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
       if rngs is not None and job.run.prev_dropout > 0:
         pv[:n][rngs[j].random(n) < job.run.prev_dropout] = -1
       prev.append(pv)
+    if cfg.frame_aux_weight > 0:
+      fk = np.full((f_pad,), -1, np.int32)
+      n = min(len(traj['frames']), f_pad)
+      q = np.asarray(traj['query'][:n], bool)
+      fk[:n][q] = actions.kinds_of(np.asarray(traj['action'][:n])[q], cfg.actions)
+      kinds.append(fk)
   iid = np.zeros((len(rows), cfg.max_instruction_len), np.int32)
   msk = np.zeros_like(iid, bool)
   for b, (_, r, _) in enumerate(rows):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
   meta = sequence.stack(metas)
-  return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if prev else None),
+  return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if prev else None,
+                      np.stack(kinds) if kinds else None),
           int(np.sum(meta.kind != sequence.PAD)))
 
 
@@ -492,7 +499,7 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 
 # ---- curves ------------------------------------------------------------------------------
 
-TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s')
+TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s', 'answer_loss', 'frame_loss', 'frame_acc')
 TB_EVAL = ('sr', 'sr_lo', 'sr_hi', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn',
            'agree', 'agree_prior', 'agree_prev_prior', 'agree_stop', 'agree_false_stop', 'agree_train', 'agree_train_prior',
            'agree_train_prev_prior', 'agree_train_stop', 'agree_train_false_stop')
@@ -594,6 +601,7 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
       rec = dict(step=step, loss=float(m['loss']), answer_acc=float(m['token_acc']), lr=float(m['lr']),
                  grad_norm=float(m['grad_norm']), tok_per_s=round(tokens / max(el, 1e-9)),
                  sec=round(el, 1), eta_s=round(eta))
+      rec.update({k: float(m[k]) for k in ('answer_loss', 'frame_loss', 'frame_acc') if k in m})
       log(f'[{step}/{tcfg.total_steps}] ' + ' '.join(
           f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))
       jlog(rec)

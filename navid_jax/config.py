@@ -153,6 +153,14 @@ class NaVidConfig:
   # (stop / forward / left / right, or none at frame 0) to that frame's tokens: VLN-CE
   # Seq2Seq's previous-action input, which NaVid leaves to the video.
   prev_action: bool = False
+  # Not in NaVid: > 0 adds a linear head on each query frame's current-frame grid tokens (as
+  # the projector gives them, before the previous-primitive embedding and without the
+  # instruction-queried token) that predicts the expert's action kind there (stop / forward /
+  # left / right); its mean cross-entropy over the batch's query frames, times this weight,
+  # joins the loss. A direct training signal for the vision tower, which otherwise learns
+  # only through the LLM: the side of a turn is in the pixels, and the answer loss alone does
+  # not put it into the frame tokens (experiments.side_probe, experiments/RESULTS.md).
+  frame_aux_weight: float = 0.0
   history_capacity: int = 64     # frames kept in the history window (ring buffer)
   max_instruction_len: int = 96  # tokens; longer instructions keep their end
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
@@ -181,6 +189,8 @@ class NaVidConfig:
     if self.packed_attention not in PACKED_ATTENTION:
       raise ValueError(f'packed_attention={self.packed_attention!r} unknown; expected one of {PACKED_ATTENTION}')
     check_packed_block(self.packed_block)
+    if not self.frame_aux_weight >= 0:
+      raise ValueError(f'frame_aux_weight={self.frame_aux_weight} must be >= 0 (0 = no frame head)')
 
   @property
   def compute_dtype(self) -> Any:

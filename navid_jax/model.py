@@ -52,10 +52,15 @@ def init_params(key: jax.Array, cfg: NaVidConfig) -> Params:
   if cfg.prev_action:
     params['prev_action'] = {'embedding': 0.02 * jax.random.normal(jax.random.fold_in(kp, 1),
                                                                    (PREV_ROWS, cfg.llm.width))}
+  if cfg.frame_aux_weight > 0:
+    fan_in = cfg.current_grid ** 2 * cfg.llm.width
+    params['frame_head'] = {'kernel': jax.random.normal(jax.random.fold_in(kp, 2), (fan_in, FRAME_KINDS))
+                                      / jnp.sqrt(fan_in), 'bias': jnp.zeros((FRAME_KINDS,))}
   return params
 
 
 PREV_ROWS = 5  # none (an episode's first frame), then primitives 0..3 (stop, forward, left, right)
+FRAME_KINDS = 4  # the frame head's classes: action kinds stop, forward, left, right (actions.STOP..RIGHT)
 
 
 def prev_primitives(prims_BF: Any) -> np.ndarray:
@@ -84,9 +89,11 @@ def check_instruction(cfg: NaVidConfig, ids_BL: Any, mask_BL: Any) -> None:
 
 
 def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, instr_ids_BL: jax.Array,
-                  instr_mask_BL: jax.Array, prev_B: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+                  instr_mask_BL: jax.Array, prev_B: jax.Array | None = None, with_grid: bool = False):
   """Frames uint8 [B,H,W,3] (one per row, with that row's instruction) ->
-  (history tokens [B,Nh,D], current tokens [B,Nc,D]) in the compute dtype.
+  (history tokens [B,Nh,D], current tokens [B,Nc,D]) in the compute dtype; with `with_grid`
+  also the current frame's grid tokens as the projector gives them [B,Ng,D] (no
+  instruction-queried token, no previous-primitive embedding: the frame head's input).
   prev_B i32[B]: the primitive executed just before each frame (-1: none, an episode's
   first frame); needed with cfg.prev_action, ignored without."""
   if cfg.prev_action and prev_B is None:
@@ -99,6 +106,7 @@ def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, inst
   proj = _projector(cfg, dt)
   hist = proj.apply({'params': params['projector']}, pooling.grid_pool(x_BPE, grid, cfg.history_grid))
   cur = proj.apply({'params': params['projector']}, pooling.grid_pool(x_BPE, grid, cfg.current_grid))
+  grid_BGD = cur
   if cfg.use_context_token:
     check_instruction(cfg, instr_ids_BL, instr_mask_BL)
     xn = vision.post_layernorm(params['vision'], cfg.vision, x_BPE, dt)
@@ -114,20 +122,30 @@ def encode_frames(params: Params, cfg: NaVidConfig, frames_BHW3: jax.Array, inst
     sep = SPECIAL_TOKENS.index('<IMG_SEP>')
     sep_BD = llm.embed(params['llm'], jnp.full((b, 1), sep, jnp.int32), dt)
     hist = jnp.concatenate([hist, sep_BD], axis=1)
+  if with_grid:
+    return hist.astype(dt), cur.astype(dt), grid_BGD.astype(dt)
   return hist.astype(dt), cur.astype(dt)
 
 
 def encode_episode(params: Params, cfg: NaVidConfig, frames_BFHW3: jax.Array,
                    instr_ids_BL: jax.Array, instr_mask_BL: jax.Array,
-                   prev_BF: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
-  """All frames of B episodes -> (hist [B,F,Nh,D], cur [B,F,Nc,D]); each frame encoded once.
+                   prev_BF: jax.Array | None = None, with_grid: bool = False):
+  """All frames of B episodes -> (hist [B,F,Nh,D], cur [B,F,Nc,D]) (with `with_grid` also
+  the grid tokens [B,F,Ng,D], as `encode_frames`); each frame encoded once.
   prev_BF: `prev_primitives` of the episodes' primitives (with cfg.prev_action)."""
   b, f = frames_BFHW3.shape[:2]
   rep = lambda a: jnp.repeat(jnp.asarray(a), f, axis=0)
   prev = None if prev_BF is None else jnp.asarray(prev_BF, jnp.int32).reshape(b * f)
-  h, c = encode_frames(params, cfg, frames_BFHW3.reshape((b * f,) + frames_BFHW3.shape[2:]),
-                       rep(instr_ids_BL), rep(instr_mask_BL), prev)
-  return h.reshape(b, f, *h.shape[1:]), c.reshape(b, f, *c.shape[1:])
+  out = encode_frames(params, cfg, frames_BFHW3.reshape((b * f,) + frames_BFHW3.shape[2:]),
+                      rep(instr_ids_BL), rep(instr_mask_BL), prev, with_grid=with_grid)
+  return tuple(x.reshape(b, f, *x.shape[1:]) for x in out)
+
+
+def frame_logits(params: Params, cfg: NaVidConfig, grid_BFGD: jax.Array) -> jax.Array:
+  """The frame head (cfg.frame_aux_weight > 0): grid tokens [B,F,Ng,D] -> fp32 logits over
+  the action kinds [B,F,FRAME_KINDS]."""
+  x = grid_BFGD.reshape(grid_BFGD.shape[:2] + (-1,)).astype(jnp.float32)
+  return x @ params['frame_head']['kernel'] + params['frame_head']['bias']
 
 
 def sequence_embeds(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,
@@ -201,19 +219,29 @@ def forward_sequence(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta,
 class Batch(NamedTuple):
   """A training batch of packed sequences: meta [B,T], frames uint8 [B,F,H,W,3],
   instruction ids/mask [B,L] (Q-Former text input), and with cfg.prev_action the
-  primitive before each frame i32[B,F] (`prev_primitives`; None without)."""
+  primitive before each frame i32[B,F] (`prev_primitives`; None without); with
+  cfg.frame_aux_weight > 0 the frame head's labels i32[B,F]: the expert's action kind at
+  each query frame (`actions.STOP`..`RIGHT`), -1 at every other frame."""
   meta: sequence.TokenMeta
   frames: jax.Array
   instr_ids: jax.Array
   instr_mask: jax.Array
   prev: Any = None
+  frame_kind: Any = None
 
 
 def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, dict]:
   """Next-token cross-entropy on answer tokens only: sum_i w_i CE_i / sum_i w_i, where
   w = 1/len(answer) per branch, so the loss is the mean over branches of each branch's
-  mean token loss (equal to the mean of the per-sample losses)."""
-  hist, cur = encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask, batch.prev)
+  mean token loss (equal to the mean of the per-sample losses). With cfg.frame_aux_weight > 0
+  plus that weight times the frame head's mean cross-entropy over the labelled frames
+  (`Batch.frame_kind`; metrics 'frame_loss', 'frame_acc')."""
+  aux = cfg.frame_aux_weight > 0
+  if aux and batch.frame_kind is None:
+    raise ValueError(f'model.frame_aux_weight={cfg.frame_aux_weight}: the batch needs frame_kind '
+                     '(the expert action kind per query frame, -1 elsewhere)')
+  enc = encode_episode(params, cfg, batch.frames, batch.instr_ids, batch.instr_mask, batch.prev, with_grid=aux)
+  hist, cur = enc[:2]
   _, hidden = forward_sequence(params, cfg, batch.meta, hist, cur, return_logits=False)
   tgt = jnp.asarray(batch.meta.target)
   w = jnp.asarray(batch.meta.loss_w) * (tgt >= 0)
@@ -224,4 +252,16 @@ def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, 
   loss = jnp.sum(w * ce) / n_branches
   correct = (jnp.argmax(logits, -1) == tgt) & (w > 0)
   tok_acc = jnp.sum(correct) / jnp.maximum(jnp.sum(w > 0), 1)
-  return loss, {'loss': loss, 'token_acc': tok_acc, 'branches': jnp.sum(w)}
+  metrics = {'loss': loss, 'token_acc': tok_acc, 'branches': jnp.sum(w)}
+  if aux:
+    lab = jnp.asarray(batch.frame_kind, jnp.int32)
+    fl = frame_logits(params, cfg, enc[2])
+    fce = -jnp.take_along_axis(jax.nn.log_softmax(fl, -1), jnp.maximum(lab, 0)[..., None], -1)[..., 0]
+    n = jnp.maximum(jnp.sum(lab >= 0), 1)
+    f_loss = jnp.sum(jnp.where(lab >= 0, fce, 0.0)) / n
+    metrics['frame_loss'] = f_loss
+    metrics['frame_acc'] = jnp.sum((jnp.argmax(fl, -1) == lab) & (lab >= 0)) / n
+    metrics['answer_loss'] = loss
+    loss = loss + cfg.frame_aux_weight * f_loss
+    metrics['loss'] = loss  # what the optimiser minimises (and the non-finite check reads)
+  return loss, metrics

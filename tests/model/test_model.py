@@ -71,3 +71,48 @@ def test_bad_instruction_shape_raises():
   with pytest.raises(ValueError, match='max_instruction_len'):
     model.encode_frames(params, cfg, jnp.zeros((1, 32, 32, 3), jnp.uint8), jnp.zeros((1, 5), jnp.int32),
                         jnp.ones((1, 5), bool))
+
+
+def test_frame_head_loss_adds_the_weighted_frame_cross_entropy():
+  """model.frame_aux_weight > 0: the loss is the answer loss plus the weight times the frame
+  head's mean CE over the labelled frames (a linear head on the current grid tokens, before the
+  previous-primitive embedding); the head trains the vision tower; a batch without labels is
+  refused; weight 0 has no head and the answer loss alone."""
+  from tests.helpers import instruction_arrays, tiny, tiny_packed_episode
+  cfg0, p0 = tiny(prev_action=True)
+  cfg, p = tiny(prev_action=True, frame_aux_weight=0.5)
+  assert 'frame_head' in p and 'frame_head' not in p0
+  assert p['frame_head']['kernel'].shape == (cfg.current_grid ** 2 * cfg.llm.width, model.FRAME_KINDS)
+  with pytest.raises(ValueError, match='frame_aux_weight=-1'):
+    get_config('tiny', frame_aux_weight=-1.0)
+  _, _, meta, _, _ = tiny_packed_episode(*tiny())  # the same token layout (neither switch changes it)
+  f = 10
+  pix = np.random.default_rng(0).integers(0, 256, (1, f, 32, 32, 3)).astype(np.uint8)
+  ids, msk = instruction_arrays(cfg, [[5, 6, 7]])
+  prev = np.array([[-1, 1, 1, 2, 2, 3, 1, 1, 0, 1]], np.int32)
+  kinds = np.full((1, f), -1, np.int32)
+  kinds[0, [0, 3, 6, 9]] = [1, 2, 3, 0]
+  batch = model.Batch(meta, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev), jnp.asarray(kinds))
+  loss, m = model.loss_fn(p, cfg, batch)
+  # by hand: the grid tokens of each frame, the head, the CE at the four labelled frames
+  _, _, grid = model.encode_episode(p, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev),
+                                    with_grid=True)
+  x = np.asarray(grid, np.float64).reshape(f, -1)
+  lg = x @ np.asarray(p['frame_head']['kernel'], np.float64) + np.asarray(p['frame_head']['bias'])
+  lp = lg - np.log(np.exp(lg - lg.max(-1, keepdims=True)).sum(-1, keepdims=True)) - lg.max(-1, keepdims=True)
+  ce = -np.mean([lp[t, k] for t, k in zip([0, 3, 6, 9], [1, 2, 3, 0])])
+  np.testing.assert_allclose(float(m['frame_loss']), ce, rtol=1e-4)
+  np.testing.assert_allclose(float(loss), float(m['answer_loss']) + 0.5 * ce, rtol=1e-5)
+  assert 0 <= float(m['frame_acc']) <= 1
+  # the grid tokens do not see the previous primitive
+  _, _, grid2 = model.encode_episode(p, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk),
+                                     jnp.zeros_like(jnp.asarray(prev)), with_grid=True)
+  np.testing.assert_array_equal(np.asarray(grid), np.asarray(grid2))
+  # the frame term alone reaches the vision tower
+  g = jax.grad(lambda q: model.loss_fn(q, cfg, batch)[0] - model.loss_fn(q, cfg, batch)[1]['answer_loss'])(p)
+  assert max(float(jnp.abs(v).max()) for v in jax.tree.leaves(g['vision'])) > 0
+  assert float(jnp.abs(g['prev_action']['embedding']).max()) == 0  # the head does not read it
+  with pytest.raises(ValueError, match='needs frame_kind'):
+    model.loss_fn(p, cfg, batch._replace(frame_kind=None))
+  loss0, m0 = model.loss_fn(p0, cfg0, batch)
+  assert 'frame_loss' not in m0 and float(loss0) == float(m0['loss'])

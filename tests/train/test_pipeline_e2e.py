@@ -652,3 +652,31 @@ def test_side_probe_reads_a_checkpoints_frame_tokens(runs):
   np.testing.assert_allclose(feat, np.asarray(cur[:, skip:], np.float32).reshape(5, -1), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match='do not fit'):
     side_probe.checkpoint_features(str(b), 4, np.zeros((2, 8, 8, 3), np.uint8))
+
+
+def test_frame_aux_weight_labels_the_query_frames_and_trains(runs, tmp_path):
+  """model.frame_aux_weight > 0: each row's frame labels are the expert's action kind at its
+  query frames and -1 elsewhere (mirrored rows too); a run with it trains and logs the frame
+  head's loss beside the answer loss."""
+  _, b, _, _, _ = runs
+  job = dataclasses.replace(_job(b), model=dataclasses.replace(_job(b).model, frame_aux_weight=0.5))
+  tok = train_state.load_tokenizer(b)
+  tp = sequence.Template.build(tok, job.model)
+  ds = data.Dataset(os.path.join(b, 'data'), job.model.actions)
+  for jb in (job, dataclasses.replace(job, run=dataclasses.replace(job.run, mirror_prob=1.0))):
+    bt, _ = training.build_batch(jb, tok, tp, ds, [0, 1], step=3)
+    for j in (0, 1):
+      tr = ds.trajectory(j)
+      tr = training.mirror_trajectory(tr, job.model.actions) if jb.run.mirror_prob else tr
+      want = np.full(bt.frame_kind.shape[1], -1)
+      q = np.nonzero(tr['query'])[0]
+      want[q] = actions.kinds_of(tr['action'][q])
+      np.testing.assert_array_equal(bt.frame_kind[j], want)
+  assert _job(b).model.frame_aux_weight == 0 and training.build_batch(_job(b), tok, tp, ds, [0], step=3)[0].frame_kind is None
+  c = tmp_path / 'aux'
+  _copy_run_inputs(b, c)
+  ovr = dict(OVR, model=dict(frame_aux_weight=0.5), train=dict(OVR['train'], total_steps=2, eval_every=2))
+  res = training.run(training.make_job('tiny', str(c), **ovr), lambda *_: None)
+  recs = [json.loads(l) for l in open(os.path.join(c, 'log.jsonl')) if '"frame_loss"' in l]
+  assert recs and all(np.isfinite(r['frame_loss']) and r['loss'] > r['answer_loss'] for r in recs)
+  assert 0 <= res['sr'] <= 1
