@@ -109,7 +109,11 @@ def test_frame_head_loss_adds_the_weighted_frame_cross_entropy():
                                      jnp.zeros_like(jnp.asarray(prev)), with_grid=True)
   np.testing.assert_array_equal(np.asarray(grid), np.asarray(grid2))
   # the frame term alone reaches the vision tower
-  g = jax.grad(lambda q: model.loss_fn(q, cfg, batch)[0] - model.loss_fn(q, cfg, batch)[1]['answer_loss'])(p)
+  def frame_term(q):
+    gr = model.encode_episode(q, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev),
+                              with_grid=True)[2]
+    return model.frame_logits(q, cfg, gr)[0, 3, 2]
+  g = jax.grad(frame_term)(p)
   assert max(float(jnp.abs(v).max()) for v in jax.tree.leaves(g['vision'])) > 0
   assert float(jnp.abs(g['prev_action']['embedding']).max()) == 0  # the head does not read it
   with pytest.raises(ValueError, match='needs frame_kind'):
