@@ -137,6 +137,9 @@ def check_packed_block(block: Any) -> int:
   return b
 
 
+FRAME_AUX_POOLS = ('flat', 'mean')
+
+
 @dataclasses.dataclass(frozen=True)
 class NaVidConfig:
   vision: VisionConfig = VisionConfig()
@@ -161,6 +164,10 @@ class NaVidConfig:
   # only through the LLM: the side of a turn is in the pixels, and the answer loss alone does
   # not put it into the frame tokens (experiments.side_probe, experiments/RESULTS.md).
   frame_aux_weight: float = 0.0
+  # The frame head's input: 'flat', the Ng grid tokens side by side (Ng*D: which token holds a
+  # feature counts), or 'mean', their mean (D: the tower must put the action into every token,
+  # where any attention over the frame's tokens finds it, as the previous-primitive embedding).
+  frame_aux_pool: str = 'flat'
   history_capacity: int = 64     # frames kept in the history window (ring buffer)
   max_instruction_len: int = 96  # tokens; longer instructions keep their end
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
@@ -191,6 +198,8 @@ class NaVidConfig:
     check_packed_block(self.packed_block)
     if not self.frame_aux_weight >= 0:
       raise ValueError(f'frame_aux_weight={self.frame_aux_weight} must be >= 0 (0 = no frame head)')
+    if self.frame_aux_pool not in FRAME_AUX_POOLS:
+      raise ValueError(f'frame_aux_pool={self.frame_aux_pool!r} unknown; expected one of {FRAME_AUX_POOLS}')
 
   @property
   def compute_dtype(self) -> Any:

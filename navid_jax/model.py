@@ -53,7 +53,7 @@ def init_params(key: jax.Array, cfg: NaVidConfig) -> Params:
     params['prev_action'] = {'embedding': 0.02 * jax.random.normal(jax.random.fold_in(kp, 1),
                                                                    (PREV_ROWS, cfg.llm.width))}
   if cfg.frame_aux_weight > 0:
-    fan_in = cfg.current_grid ** 2 * cfg.llm.width
+    fan_in = cfg.llm.width * (cfg.current_grid ** 2 if cfg.frame_aux_pool == 'flat' else 1)
     params['frame_head'] = {'kernel': jax.random.normal(jax.random.fold_in(kp, 2), (fan_in, FRAME_KINDS))
                                       / jnp.sqrt(fan_in), 'bias': jnp.zeros((FRAME_KINDS,))}
   return params
@@ -143,8 +143,10 @@ def encode_episode(params: Params, cfg: NaVidConfig, frames_BFHW3: jax.Array,
 
 def frame_logits(params: Params, cfg: NaVidConfig, grid_BFGD: jax.Array) -> jax.Array:
   """The frame head (cfg.frame_aux_weight > 0): grid tokens [B,F,Ng,D] -> fp32 logits over
-  the action kinds [B,F,FRAME_KINDS]."""
-  x = grid_BFGD.reshape(grid_BFGD.shape[:2] + (-1,)).astype(jnp.float32)
+  the action kinds [B,F,FRAME_KINDS], from the tokens side by side (cfg.frame_aux_pool 'flat')
+  or their mean ('mean')."""
+  x = grid_BFGD.astype(jnp.float32)
+  x = x.reshape(x.shape[:2] + (-1,)) if cfg.frame_aux_pool == 'flat' else jnp.mean(x, axis=2)
   return x @ params['frame_head']['kernel'] + params['frame_head']['bias']
 
 

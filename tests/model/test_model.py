@@ -120,3 +120,15 @@ def test_frame_head_loss_adds_the_weighted_frame_cross_entropy():
     model.loss_fn(p, cfg, batch._replace(frame_kind=None))
   loss0, m0 = model.loss_fn(p0, cfg0, batch)
   assert 'frame_loss' not in m0 and float(loss0) == float(m0['loss'])
+
+
+def test_frame_head_on_the_mean_token():
+  """model.frame_aux_pool='mean': the head reads the mean of the frame's grid tokens [D]."""
+  cfg = get_config('tiny', frame_aux_weight=1.0, frame_aux_pool='mean')
+  p = model.init_params(jax.random.key(1), cfg)
+  assert p['frame_head']['kernel'].shape == (cfg.llm.width, model.FRAME_KINDS)
+  grid = jax.random.normal(jax.random.key(2), (2, 3, cfg.current_grid ** 2, cfg.llm.width))
+  want = np.asarray(grid).mean(2) @ np.asarray(p['frame_head']['kernel']) + np.asarray(p['frame_head']['bias'])
+  np.testing.assert_allclose(np.asarray(model.frame_logits(p, cfg, grid)), want, rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="frame_aux_pool='max'"):
+    get_config('tiny', frame_aux_pool='max')
