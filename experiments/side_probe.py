@@ -20,13 +20,14 @@ in a mirror), so the probe has no preferred side of its own.
 With `--features RUN_DIR` the probe reads a trained NaVid-JAX checkpoint's own view of the
 current frame instead of the pixels: the frame's grid tokens as they enter the LLM
 (`model.encode_frames`: vision tower, grid pooling, projector; without the instruction-queried
-token, and with the same "no previous primitive" embedding for every frame, so neither the
-text nor the last action can leak in), through a linear read-out. Beside the pixel probe it
+token and the previous-primitive embedding, so neither the text nor the last action can leak
+in: the frame head's input), side by side or (`--pool mean`) their mean, through a linear
+read-out. Beside the pixel probe it
 says whether the side is lost in the vision tower or after it, in the LLM.
 
   python -m experiments.side_probe --data RUN/data [--preset tiny] [--holdout-scenes 12]
       [--frames 1] [--steps 1500] [--batch 128] [--seed 0] [--out FILE.json]
-  python -m experiments.side_probe --data RUN/data --features RUN [--checkpoint latest]
+  python -m experiments.side_probe --data RUN/data --features RUN [--checkpoint latest] [--pool mean]
 """
 from __future__ import annotations
 
@@ -97,10 +98,10 @@ def mirror(x: jax.Array, side: jax.Array, flip: jax.Array):
   return jnp.where(flip[:, None, None, None], x[:, :, ::-1], x), jnp.where(flip, 1 - side, side)
 
 
-def train_probe(x, side, steps: int, batch: int, seed: int, lr: float = 1e-3, log=None, model=None):
-  """Fit `model` (default `Probe`, with mirror augmentation; any other, e.g. `Linear` on
-  features, without) on (x, side); returns (model, params)."""
-  augment = model is None
+def train_probe(x, side, steps: int, batch: int, seed: int, lr: float = 1e-3, log=None,
+                model: nn.Module | None = None, augment: bool = True):
+  """Fit `model` (default `Probe`) on (x, side), with `augment` each sample mirrored with
+  probability 1/2 (frames only: features cannot be flipped); returns (model, params)."""
   model = Probe() if model is None else model
   key = jax.random.PRNGKey(seed)
   params = model.init(key, jnp.zeros((1,) + x.shape[1:], x.dtype))
@@ -132,9 +133,11 @@ def predict(model, params, x, batch: int = 512) -> np.ndarray:
   return np.concatenate([np.asarray(f(jnp.asarray(x[s:s + batch]))) for s in range(0, len(x), batch)])
 
 
-def checkpoint_features(run_dir: str, checkpoint, frames_NHW3: np.ndarray, batch: int = 256) -> np.ndarray:
-  """The checkpoint's current-frame grid tokens at the LLM input, flattened [N, Ng*D] fp32
-  (no instruction-queried token; every frame with the episode-start previous primitive)."""
+def checkpoint_features(run_dir: str, checkpoint, frames_NHW3: np.ndarray, batch: int = 256,
+                        pool: str = 'flat') -> np.ndarray:
+  """The checkpoint's current-frame grid tokens, the frame head's input (`model.encode_frames`
+  with_grid: no instruction-queried token, no previous-primitive embedding), pooled by
+  `model.pool_grid` ('flat' [N, Ng*D], 'mean' [N, D]), fp32."""
   from experiments import run_dirs
   from navid_jax import model as model_lib
   policy, _ = run_dirs.load_agent(run_dir, checkpoint)
@@ -142,16 +145,15 @@ def checkpoint_features(run_dir: str, checkpoint, frames_NHW3: np.ndarray, batch
   if tuple(frames_NHW3.shape[1:]) != (cfg.vision.image_size, cfg.vision.image_size, 3):
     raise ValueError(f'frames of {frames_NHW3.shape[1:]} do not fit the checkpoint\'s '
                      f'{cfg.vision.image_size} px vision tower')
-  skip = int(cfg.use_context_token)
-  L = cfg.max_instruction_len  # a one-token instruction: its token is dropped anyway
+  L = cfg.max_instruction_len  # a one-token instruction: the context token it feeds is not read
   ids, mask = jnp.ones((1, L), jnp.int32), jnp.arange(L)[None] < 1
 
   @jax.jit
   def f(fr):
     n = fr.shape[0]
-    _, cur = model_lib.encode_frames(params, cfg, fr, jnp.repeat(ids, n, 0), jnp.repeat(mask, n, 0),
-                                     jnp.full((n,), -1, jnp.int32))
-    return cur[:, skip:].reshape(n, -1).astype(jnp.float32)
+    grid = model_lib.encode_frames(params, cfg, fr, jnp.repeat(ids, n, 0), jnp.repeat(mask, n, 0),
+                                   jnp.full((n,), -1, jnp.int32), with_grid=True)[2]
+    return model_lib.pool_grid(grid, pool)
 
   out = []
   for s in range(0, len(frames_NHW3), batch):
@@ -187,17 +189,18 @@ def run(a: argparse.Namespace, log=print) -> dict:
   if a.features:
     if a.frames != 1:
       raise ValueError(f'--frames {a.frames}: --features reads the current frame only (--frames 1)')
-    x = checkpoint_features(a.features, a.checkpoint, x)
+    x = checkpoint_features(a.features, a.checkpoint, x, pool=a.pool)
     mu, sd = x[tr].mean(0), x[tr].std(0) + 1e-6  # standardised on the training turns
     x, probe = (x - mu) / sd, Linear()
-    log(f'features of {a.features} (checkpoint {a.checkpoint}): {x.shape[1]} per frame')
-  model, params = train_probe(x[tr], smp['side'][tr], a.steps, a.batch, a.seed, log=log, model=probe)
+    log(f'features of {a.features} (checkpoint {a.checkpoint}, {a.pool}): {x.shape[1]} per frame')
+  model, params = train_probe(x[tr], smp['side'][tr], a.steps, a.batch, a.seed, log=log, model=probe,
+                              augment=not a.features)
   y = smp['side']
   pred = predict(model, params, x)
   first, cont = ~smp['prev_turn'], smp['prev_turn']
   right_share = float(y[tr].mean())
   res = dict(data=a.data, frames=a.frames, steps=a.steps, holdout_scenes=a.holdout_scenes,
-             input=f'features:{a.features}@{a.checkpoint}' if a.features else 'pixels',
+             input=f'features:{a.features}@{a.checkpoint}:{a.pool}' if a.features else 'pixels',
              train=_acc(pred, y, tr), heldout=_acc(pred, y, te),
              heldout_first=_acc(pred, y, te & first), heldout_continued=_acc(pred, y, te & cont),
              majority_heldout=float(max((y[te] == 1).mean(), (y[te] == 0).mean())),
@@ -222,6 +225,8 @@ def parse(argv):
   p.add_argument('--seed', type=int, default=0)
   p.add_argument('--features', default='', help="a run directory: probe its checkpoint's frame tokens")
   p.add_argument('--checkpoint', default='latest', help='with --features: step, latest or best')
+  p.add_argument('--pool', default='flat', choices=('flat', 'mean'),
+                 help="with --features: the grid tokens side by side or their mean (model.pool_grid)")
   p.add_argument('--out', default='')
   return p.parse_args(argv)
 

@@ -414,16 +414,15 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
     fr = np.zeros((f_pad,) + traj['frames'].shape[1:], np.uint8)
     fr[:len(traj['frames'])] = traj['frames'][:f_pad]
     frames.append(fr)
+    n = min(len(traj['frames']), f_pad)
     if cfg.prev_action:
       pv = np.full((f_pad,), -1, np.int32)  # frames past the trajectory: never referenced
-      n = min(len(traj['frames']), f_pad)
       pv[:n] = model.prev_primitives(traj['primitives'][:n])
       if rngs is not None and job.run.prev_dropout > 0:
         pv[:n][rngs[j].random(n) < job.run.prev_dropout] = -1
       prev.append(pv)
     if cfg.frame_aux_weight > 0:
       fk = np.full((f_pad,), -1, np.int32)
-      n = min(len(traj['frames']), f_pad)
       q = np.asarray(traj['query'][:n], bool)
       fk[:n][q] = actions.kinds_of(np.asarray(traj['action'][:n])[q], cfg.actions)
       kinds.append(fk)

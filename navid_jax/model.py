@@ -141,13 +141,17 @@ def encode_episode(params: Params, cfg: NaVidConfig, frames_BFHW3: jax.Array,
   return tuple(x.reshape(b, f, *x.shape[1:]) for x in out)
 
 
+def pool_grid(grid_GD: jax.Array, pool: str) -> jax.Array:
+  """Grid tokens [..., Ng, D] -> fp32 [..., Ng*D] side by side ('flat') or their mean [..., D]
+  ('mean'): the frame head's input (`NaVidConfig.frame_aux_pool`)."""
+  x = jnp.asarray(grid_GD).astype(jnp.float32)
+  return x.reshape(x.shape[:-2] + (-1,)) if pool == 'flat' else jnp.mean(x, axis=-2)
+
+
 def frame_logits(params: Params, cfg: NaVidConfig, grid_BFGD: jax.Array) -> jax.Array:
   """The frame head (cfg.frame_aux_weight > 0): grid tokens [B,F,Ng,D] -> fp32 logits over
-  the action kinds [B,F,FRAME_KINDS], from the tokens side by side (cfg.frame_aux_pool 'flat')
-  or their mean ('mean')."""
-  x = grid_BFGD.astype(jnp.float32)
-  x = x.reshape(x.shape[:2] + (-1,)) if cfg.frame_aux_pool == 'flat' else jnp.mean(x, axis=2)
-  return x @ params['frame_head']['kernel'] + params['frame_head']['bias']
+  the action kinds [B,F,FRAME_KINDS], from `pool_grid` by cfg.frame_aux_pool."""
+  return pool_grid(grid_BFGD, cfg.frame_aux_pool) @ params['frame_head']['kernel'] + params['frame_head']['bias']
 
 
 def sequence_embeds(params: Params, cfg: NaVidConfig, meta: sequence.TokenMeta, hist_BFND: jax.Array,

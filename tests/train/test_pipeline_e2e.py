@@ -635,8 +635,9 @@ def test_mirror_prob_mirrors_the_rows_of_a_batch(runs):
 
 
 def test_side_probe_reads_a_checkpoints_frame_tokens(runs):
-  """side_probe --features: the checkpoint's current-frame grid tokens at the LLM input, with no
-  instruction-queried token and the episode-start previous primitive, for any instruction."""
+  """side_probe --features: the checkpoint's current-frame grid tokens (the frame head's input:
+  no instruction-queried token, no previous-primitive embedding), for any instruction, side by
+  side or their mean."""
   from experiments import side_probe
   _, b, _, _, _ = runs
   cfg = training.make_job('tiny', str(b)).model
@@ -646,10 +647,13 @@ def test_side_probe_reads_a_checkpoints_frame_tokens(runs):
   pol, _ = run_dirs.load_agent(str(b), 4)
   L = pol.agent.cfg.max_instruction_len
   ids = np.tile(np.arange(L, dtype=np.int32) + 7, (5, 1))  # another instruction: no effect
-  _, cur = model.encode_frames(pol.params, pol.agent.cfg, fr, ids, np.ones((5, L), bool), np.full(5, -1))
+  _, cur, grid = model.encode_frames(pol.params, pol.agent.cfg, fr, ids, np.ones((5, L), bool), np.full(5, 2),
+                                     with_grid=True)  # another previous primitive: no effect
   skip = int(pol.agent.cfg.use_context_token)
   assert feat.shape == (5, (cur.shape[1] - skip) * cur.shape[2]) and cfg.current_grid ** 2 == cur.shape[1] - skip
-  np.testing.assert_allclose(feat, np.asarray(cur[:, skip:], np.float32).reshape(5, -1), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(feat, np.asarray(grid, np.float32).reshape(5, -1), rtol=1e-5, atol=1e-5)
+  mean = side_probe.checkpoint_features(str(b), 4, fr, batch=8, pool='mean')
+  np.testing.assert_allclose(mean, np.asarray(grid, np.float32).mean(1), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match='do not fit'):
     side_probe.checkpoint_features(str(b), 4, np.zeros((2, 8, 8, 3), np.uint8))
 

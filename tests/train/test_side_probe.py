@@ -33,7 +33,7 @@ def make_data(root, n_eps, show_side: bool, seed=0):
 
 def args(root, **kw):
   base = dict(data=str(root), preset='tiny', holdout_scenes=12, frames=1, steps=150, batch=64, seed=0, out='',
-              features='', checkpoint='latest')
+              features='', checkpoint='latest', pool='flat')
   return argparse.Namespace(**dict(base, **kw))
 
 
