@@ -25,15 +25,22 @@ in: the frame head's input), side by side or (`--pool mean`) their mean, through
 read-out. Beside the pixel probe it
 says whether the side is lost in the vision tower or after it, in the LLM.
 
+With `--tower PRESET` the probe is that preset's own vision tower, trained from scratch on the
+side alone (patch features pooled to the current frame's grid, side by side or their mean, a
+linear read-out): beside the CNN it says whether our tower can learn the side from these pixels
+with this much data when nothing else competes for it.
+
   python -m experiments.side_probe --data RUN/data [--preset tiny] [--holdout-scenes 12]
       [--frames 1] [--steps 1500] [--batch 128] [--seed 0] [--out FILE.json]
   python -m experiments.side_probe --data RUN/data --features RUN [--checkpoint latest] [--pool mean]
+  python -m experiments.side_probe --data RUN/data --tower PRESET [--set vision.stem=conv] [--pool mean]
 """
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -43,6 +50,7 @@ import optax
 
 from experiments import run_tool
 from navid_jax import actions, data
+from navid_jax.config import override
 from sim.config import get_sim_config
 
 
@@ -52,6 +60,24 @@ class Linear(nn.Module):
   @nn.compact
   def __call__(self, x):
     return nn.Dense(2)(x)
+
+
+class TowerProbe(nn.Module):
+  """uint8 frames [N,H,W,3] -> side logits [N,2] through a NaVid-JAX vision tower of `cfg`
+  (from scratch), its patch features pooled to the current frame's grid
+  (`pooling.grid_pool` to cfg.current_grid, as `model.encode_frames`), then side by side or
+  their mean (`model.pool_grid`), then one linear layer: the frame head's path without the
+  LLM's projector (a linear map, which the read-out absorbs)."""
+  cfg: Any
+  pool: str = 'mean'
+
+  @nn.compact
+  def __call__(self, x):
+    from navid_jax import model as model_lib, pooling, vision
+    v = self.cfg.vision
+    feats = vision.VisionTransformer(v, name='tower')(vision.normalize_images(x), False)[:, 1:]
+    grid = pooling.grid_pool(feats, v.grid, self.cfg.current_grid)
+    return nn.Dense(2)(model_lib.pool_grid(grid, self.pool))
 
 
 class Probe(nn.Module):
@@ -171,6 +197,16 @@ def _acc(pred, y, mask) -> dict:
 def run(a: argparse.Namespace, log=print) -> dict:
   if a.frames < 1:
     raise ValueError(f'--frames {a.frames} must be >= 1')
+  cfg = None
+  if a.tower and a.features:
+    raise ValueError('--tower and --features exclude each other (train a tower, or read a checkpoint\'s)')
+  if a.tower:
+    from navid_jax.config import get_config
+    if a.frames != 1:
+      raise ValueError(f'--frames {a.frames}: --tower sees the current frame only (--frames 1)')
+    cfg = override(get_config(a.tower), list(a.set))
+  elif a.set:
+    raise ValueError(f'--set {a.set}: only with --tower (model config fields)')
   scfg = get_sim_config(a.preset)
   if not 1 <= a.holdout_scenes < scfg.num_train_scenes:
     raise ValueError(f'--holdout-scenes {a.holdout_scenes} must lie in 1..{scfg.num_train_scenes - 1} '
@@ -186,6 +222,13 @@ def run(a: argparse.Namespace, log=print) -> dict:
   log(f'{int(tr.sum())} training turns, {int(te.sum())} held out ({a.holdout_scenes} scenes); '
       f'frames {smp["x"].shape[1:]}')
   x, probe = smp['x'], None
+  if a.tower:
+    if tuple(x.shape[1:]) != (cfg.vision.image_size,) * 2 + (3,):
+      raise ValueError(f'--tower {a.tower}: its vision tower takes {cfg.vision.image_size} px frames, '
+                       f'the data hold {x.shape[1:3]}')
+    probe = TowerProbe(cfg, a.pool)
+    log(f'vision tower of {a.tower!r} from scratch ({cfg.vision.stem} stem, {a.pool} of '
+        f'{cfg.current_grid}x{cfg.current_grid} grid tokens)')
   if a.features:
     if a.frames != 1:
       raise ValueError(f'--frames {a.frames}: --features reads the current frame only (--frames 1)')
@@ -200,7 +243,9 @@ def run(a: argparse.Namespace, log=print) -> dict:
   first, cont = ~smp['prev_turn'], smp['prev_turn']
   right_share = float(y[tr].mean())
   res = dict(data=a.data, frames=a.frames, steps=a.steps, holdout_scenes=a.holdout_scenes,
-             input=f'features:{a.features}@{a.checkpoint}:{a.pool}' if a.features else 'pixels',
+             input=(f'features:{a.features}@{a.checkpoint}:{a.pool}' if a.features else
+                    f'tower:{a.tower}:{a.pool}' + ''.join(f' {x}' for x in a.set) if a.tower else 'pixels'),
+             batch=a.batch,
              train=_acc(pred, y, tr), heldout=_acc(pred, y, te),
              heldout_first=_acc(pred, y, te & first), heldout_continued=_acc(pred, y, te & cont),
              majority_heldout=float(max((y[te] == 1).mean(), (y[te] == 0).mean())),
@@ -226,7 +271,11 @@ def parse(argv):
   p.add_argument('--features', default='', help="a run directory: probe its checkpoint's frame tokens")
   p.add_argument('--checkpoint', default='latest', help='with --features: step, latest or best')
   p.add_argument('--pool', default='flat', choices=('flat', 'mean'),
-                 help="with --features: the grid tokens side by side or their mean (model.pool_grid)")
+                 help="with --features or --tower: the grid tokens side by side or their mean (model.pool_grid)")
+  p.add_argument('--tower', default='', help='a model preset: train its vision tower from scratch, '
+                 'with a linear read-out, on the pixels (is the side learnable by our tower?)')
+  p.add_argument('--set', nargs='*', default=[], metavar='FIELD=VALUE',
+                 help='with --tower: model config overrides, e.g. vision.stem=conv')
   p.add_argument('--out', default='')
   return p.parse_args(argv)
 

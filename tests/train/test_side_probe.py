@@ -33,7 +33,7 @@ def make_data(root, n_eps, show_side: bool, seed=0):
 
 def args(root, **kw):
   base = dict(data=str(root), preset='tiny', holdout_scenes=12, frames=1, steps=150, batch=64, seed=0, out='',
-              features='', checkpoint='latest', pool='flat')
+              features='', checkpoint='latest', pool='flat', tower='', set=[])
   return argparse.Namespace(**dict(base, **kw))
 
 
@@ -72,3 +72,31 @@ def test_bad_arguments_are_named(tmp_path):
     side_probe.run(args(tmp_path, holdout_scenes=61))
   with pytest.raises(FileNotFoundError, match='no dataset'):
     side_probe.run(args(tmp_path / 'missing'))
+
+
+TOWER = ['vision.image_size=16', 'current_grid=2']  # tiny's tower on 16 px: a 2 x 2 patch grid
+
+
+def test_tower_probe_learns_a_visible_side_and_not_an_invisible_one(tmp_path):
+  make_data(tmp_path / 'a', 122, show_side=True)
+  seen = side_probe.run(args(tmp_path / 'a', tower='tiny', set=TOWER, steps=200), log=lambda *_: None)
+  assert seen['input'] == 'tower:tiny:flat ' + ' '.join(TOWER)
+  assert seen['heldout']['acc'] > 0.9
+  make_data(tmp_path / 'b', 122, show_side=False, seed=1)
+  blind = side_probe.run(args(tmp_path / 'b', tower='tiny', set=TOWER, steps=200, pool='mean'),
+                         log=lambda *_: None)
+  assert blind['heldout']['acc'] < 0.7
+
+
+def test_tower_probe_bad_arguments_are_named(tmp_path):
+  make_data(tmp_path / 'd', 20, show_side=False)  # scenes 12-19 train
+  with pytest.raises(ValueError, match='exclude each other'):
+    side_probe.run(args(tmp_path / 'd', tower='tiny', features='runs/x'))
+  with pytest.raises(ValueError, match='--frames 2: --tower'):
+    side_probe.run(args(tmp_path / 'd', tower='tiny', set=TOWER, frames=2))
+  with pytest.raises(ValueError, match='takes 32 px frames'):
+    side_probe.run(args(tmp_path / 'd', tower='tiny'))
+  with pytest.raises(ValueError, match='only with --tower'):
+    side_probe.run(args(tmp_path / 'd', set=['current_grid=2']))
+  with pytest.raises(ValueError, match='unknown preset'):
+    side_probe.run(args(tmp_path / 'd', tower='huge'))
