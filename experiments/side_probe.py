@@ -49,8 +49,9 @@ import numpy as np
 import optax
 
 from experiments import run_tool
-from navid_jax import actions, data
-from navid_jax.config import override
+from navid_jax import actions, data, pooling, vision
+from navid_jax import model as model_lib
+from navid_jax.config import get_config, override
 from sim.config import get_sim_config
 
 
@@ -73,7 +74,6 @@ class TowerProbe(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    from navid_jax import model as model_lib, pooling, vision
     v = self.cfg.vision
     feats = vision.VisionTransformer(v, name='tower')(vision.normalize_images(x), False)[:, 1:]
     grid = pooling.grid_pool(feats, v.grid, self.cfg.current_grid)
@@ -165,7 +165,6 @@ def checkpoint_features(run_dir: str, checkpoint, frames_NHW3: np.ndarray, batch
   with_grid: no instruction-queried token, no previous-primitive embedding), pooled by
   `model.pool_grid` ('flat' [N, Ng*D], 'mean' [N, D]), fp32."""
   from experiments import run_dirs
-  from navid_jax import model as model_lib
   policy, _ = run_dirs.load_agent(run_dir, checkpoint)
   cfg, params = policy.agent.cfg, policy.params
   if tuple(frames_NHW3.shape[1:]) != (cfg.vision.image_size, cfg.vision.image_size, 3):
@@ -201,7 +200,6 @@ def run(a: argparse.Namespace, log=print) -> dict:
   if a.tower and a.features:
     raise ValueError('--tower and --features exclude each other (train a tower, or read a checkpoint\'s)')
   if a.tower:
-    from navid_jax.config import get_config
     if a.frames != 1:
       raise ValueError(f'--frames {a.frames}: --tower sees the current frame only (--frames 1)')
     cfg = override(get_config(a.tower), list(a.set))
@@ -244,7 +242,7 @@ def run(a: argparse.Namespace, log=print) -> dict:
   right_share = float(y[tr].mean())
   res = dict(data=a.data, frames=a.frames, steps=a.steps, holdout_scenes=a.holdout_scenes,
              input=(f'features:{a.features}@{a.checkpoint}:{a.pool}' if a.features else
-                    f'tower:{a.tower}:{a.pool}' + ''.join(f' {x}' for x in a.set) if a.tower else 'pixels'),
+                    ' '.join([f'tower:{a.tower}:{a.pool}', *a.set]) if a.tower else 'pixels'),
              batch=a.batch,
              train=_acc(pred, y, tr), heldout=_acc(pred, y, te),
              heldout_first=_acc(pred, y, te & first), heldout_continued=_acc(pred, y, te & cont),
