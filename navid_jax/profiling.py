@@ -45,12 +45,37 @@ def read_events(trace_dir: str) -> dict[str, list[float]]:
   return dict(out)
 
 
+# What an event is, from its name, first match wins: cuDNN / Pallas attention kernels, then
+# matrix products (cuBLAS's nvjet / cutlass / xmma kernels, XLA's Triton gemm fusions, the
+# CPU's dot thunks), then data movement (memcpy / memset, copy and transpose fusions), then
+# reductions (layer norms, softmax, sums: XLA's reduce fusions), then the remaining XLA fusions
+# (elementwise work), then anything else.
+KERNEL_KINDS = (
+    ('attention', ('sdpa', 'flash', 'fmha', 'attention')),
+    ('gemm', ('gemm', 'nvjet', 'cublas', 'cutlass', 'xmma', 'matmul', 'dot')),
+    ('copy', ('memcpy', 'memset', 'copy', 'transpose', 'dynamic-slice', 'dynamic_slice')),
+    ('reduce', ('reduce', 'reduction')),
+    ('elementwise', ('fusion', 'loop_', 'wrapped_')),
+)
+
+
+def kernel_kind(name: str) -> str:
+  """The kind of a device event (KERNEL_KINDS' names, or 'other')."""
+  low = name.lower()
+  for kind, marks in KERNEL_KINDS:
+    if any(m in low for m in marks):
+      return kind
+  return 'other'
+
+
 def kernel_table(fn: Callable[[], Any], iters: int = 5, top: int = 12,
                  name_width: int = 96) -> dict[str, Any]:
   """Profile `iters` calls of `fn` (already compiled: call it once before). Returns
-  {'iters', 'events_per_iter', 'busy_us_per_iter', 'kernels': [{name, calls_per_iter,
-  us_per_iter, share}, ...] (the `top` largest by time)}. `busy` is the sum of event
-  durations, not wall time: the gap between it and the step's wall time is idle device."""
+  {'iters', 'events_per_iter', 'busy_us_per_iter', 'kinds': {kind: {calls_per_iter,
+  us_per_iter, share}} (every event, summed by `kernel_kind`), 'kernels': [{name, kind,
+  calls_per_iter, us_per_iter, share}, ...] (the `top` largest by time)}. `busy` is the sum
+  of event durations, not wall time: the gap between it and the step's wall time is idle
+  device."""
   if iters < 1:
     raise ValueError(f'iters must be >= 1, got {iters}')
   with tempfile.TemporaryDirectory() as d:
@@ -60,21 +85,31 @@ def kernel_table(fn: Callable[[], Any], iters: int = 5, top: int = 12,
     events = read_events(d)
   total = sum(sum(v) for v in events.values())
   ranked = sorted(events.items(), key=lambda kv: -sum(kv[1]))
-  kernels = [dict(name=name[:name_width], calls_per_iter=round(len(v) / iters, 2),
+  kernels = [dict(name=name[:name_width], kind=kernel_kind(name), calls_per_iter=round(len(v) / iters, 2),
                   us_per_iter=round(sum(v) / iters, 1),
                   share=round(sum(v) / total, 4) if total else 0.0)
              for name, v in ranked[:top]]
+  by_kind: dict[str, list[float]] = collections.defaultdict(list)
+  for name, v in events.items():
+    by_kind[kernel_kind(name)] += v
+  kinds = {k: dict(calls_per_iter=round(len(v) / iters, 2), us_per_iter=round(sum(v) / iters, 1),
+                   share=round(sum(v) / total, 4) if total else 0.0)
+           for k, v in sorted(by_kind.items(), key=lambda kv: -sum(kv[1]))}
   return dict(iters=iters, events_per_iter=round(sum(len(v) for v in events.values()) / iters, 1),
-              busy_us_per_iter=round(total / iters, 1), kernels=kernels)
+              busy_us_per_iter=round(total / iters, 1), kinds=kinds, kernels=kernels)
 
 
 def format_table(title: str, table: dict[str, Any]) -> str:
   """The table as text lines for a log."""
   lines = [f'{title}: {table["events_per_iter"]} device events and {table["busy_us_per_iter"]} us '
            f'busy per call (over {table["iters"]} calls)',
-           f'  {"us/call":>9} {"share":>6} {"n/call":>7}  kernel']
+           f'  {"us/call":>9} {"share":>6} {"n/call":>7}  kind (every event)']
+  for kind, k in table['kinds'].items():
+    lines.append(f'  {k["us_per_iter"]:>9.1f} {100 * k["share"]:>5.1f}% {k["calls_per_iter"]:>7}  {kind}')
+  lines.append(f'  {"us/call":>9} {"share":>6} {"n/call":>7}  kernel (the largest)')
   for k in table['kernels']:
-    lines.append(f'  {k["us_per_iter"]:>9.1f} {100 * k["share"]:>5.1f}% {k["calls_per_iter"]:>7}  {k["name"]}')
+    lines.append(f'  {k["us_per_iter"]:>9.1f} {100 * k["share"]:>5.1f}% {k["calls_per_iter"]:>7}  '
+                 f'{k["kind"]:<11} {k["name"]}')
   return '\n'.join(lines)
 
 

@@ -156,6 +156,24 @@ def test_baseline_decodes_what_the_greedy_agent_decodes(tiny_bench):
   assert int(action[0]) == int(np.where(info.invalid, -1, info.action)[0])
 
 
+def test_kernel_kind_names_gpu_kernels():
+  """Kernel names as the H100 profiles of BENCHMARKS.md show them fall into their kinds."""
+  from navid_jax import profiling
+  cases = {
+      'cudnn_generated_fort_native_sdpa_sm90_flash_bprop_wgmma_f16_knob_26_64x64x64': 'attention',
+      'sparse_flash_dkdv': 'attention',
+      'nvjet_sm90_tst_128x160_64x5_2x1_v_bz_TNT': 'gemm',
+      'sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64': 'gemm',
+      'gemm_fusion_dot_general_3': 'gemm',
+      'memcpy128': 'copy', 'copy_fusion_12': 'copy', 'loop_transpose_fusion': 'copy',
+      'input_reduce_fusion_7': 'reduce',
+      'loop_multiply_fusion_25': 'elementwise', 'loop_broadcast_fusion_37': 'elementwise',
+      'wrapped_convert': 'elementwise', 'rng_get_and_update_state': 'other',
+  }
+  for name, kind in cases.items():
+    assert profiling.kernel_kind(name) == kind, name
+
+
 def test_kernel_table_counts_a_known_call():
   """The profiler's table sees the calls: the largest event of a jitted matmul runs in
   every one of them; bad input is refused."""
@@ -166,7 +184,14 @@ def test_kernel_table_counts_a_known_call():
   t = profiling.kernel_table(lambda: f(x), iters=3)
   assert t['iters'] == 3 and t['busy_us_per_iter'] > 0
   assert t['kernels'][0]['calls_per_iter'] >= 1  # the largest (the matmul's) runs in every call
-  assert 'us/call' in profiling.format_table('f', t)
+  text = profiling.format_table('f', t)
+  assert 'us/call' in text and 'kind (every event)' in text
+  # the kinds cover every event: their times add up to the busy time, their shares to 1
+  kinds = t['kinds']
+  assert sum(k['us_per_iter'] for k in kinds.values()) == pytest.approx(t['busy_us_per_iter'], rel=1e-3, abs=0.5)
+  assert sum(k['share'] for k in kinds.values()) == pytest.approx(1.0, abs=1e-3)
+  assert sum(k['calls_per_iter'] for k in kinds.values()) == pytest.approx(t['events_per_iter'], abs=0.05)
+  assert all(k['kind'] == profiling.kernel_kind(k['name']) for k in t['kernels'])
   with pytest.raises(ValueError, match='iters must be >= 1, got 0'):
     profiling.kernel_table(lambda: f(x), iters=0)
   with pytest.raises(FileNotFoundError, match='xplane'):
