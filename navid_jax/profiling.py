@@ -45,11 +45,12 @@ def read_events(trace_dir: str) -> dict[str, list[float]]:
   return dict(out)
 
 
-# What an event is, from its name, first match wins: cuDNN / Pallas attention kernels, then
-# matrix products (cuBLAS's nvjet / cutlass / xmma kernels, XLA's Triton gemm fusions, the
-# CPU's dot thunks), then data movement (memcpy / memset, copy and transpose fusions), then
-# reductions (layer norms, softmax, sums: XLA's reduce fusions), then the remaining XLA fusions
-# (elementwise work), then anything else.
+# What a GPU event is, from its name, first match wins: cuDNN / Pallas attention kernels, then
+# matrix products (cuBLAS's nvjet / cutlass / xmma kernels, XLA's Triton gemm fusions), then
+# data movement (memcpy / memset, copy and transpose fusions), then reductions (layer norms,
+# softmax, sums: XLA's reduce fusions), then the remaining XLA fusions (elementwise work), then
+# anything else. On a CPU XLA folds the matmuls into fusions of other names, so there the kinds
+# say little.
 KERNEL_KINDS = (
     ('attention', ('sdpa', 'flash', 'fmha', 'attention')),
     ('gemm', ('gemm', 'nvjet', 'cublas', 'cutlass', 'xmma', 'matmul', 'dot')),
@@ -85,16 +86,15 @@ def kernel_table(fn: Callable[[], Any], iters: int = 5, top: int = 12,
     events = read_events(d)
   total = sum(sum(v) for v in events.values())
   ranked = sorted(events.items(), key=lambda kv: -sum(kv[1]))
-  kernels = [dict(name=name[:name_width], kind=kernel_kind(name), calls_per_iter=round(len(v) / iters, 2),
-                  us_per_iter=round(sum(v) / iters, 1),
-                  share=round(sum(v) / total, 4) if total else 0.0)
-             for name, v in ranked[:top]]
+  def row(v: list[float]) -> dict:
+    return dict(calls_per_iter=round(len(v) / iters, 2), us_per_iter=round(sum(v) / iters, 1),
+                share=round(sum(v) / total, 4) if total else 0.0)
+
+  kernels = [dict(name=name[:name_width], kind=kernel_kind(name), **row(v)) for name, v in ranked[:top]]
   by_kind: dict[str, list[float]] = collections.defaultdict(list)
   for name, v in events.items():
     by_kind[kernel_kind(name)] += v
-  kinds = {k: dict(calls_per_iter=round(len(v) / iters, 2), us_per_iter=round(sum(v) / iters, 1),
-                   share=round(sum(v) / total, 4) if total else 0.0)
-           for k, v in sorted(by_kind.items(), key=lambda kv: -sum(kv[1]))}
+  kinds = {k: row(v) for k, v in sorted(by_kind.items(), key=lambda kv: -sum(kv[1]))}
   return dict(iters=iters, events_per_iter=round(sum(len(v) for v in events.values()) / iters, 1),
               busy_us_per_iter=round(total / iters, 1), kinds=kinds, kernels=kernels)
 
