@@ -371,12 +371,14 @@ def mirror_trajectory(traj: dict, acfg) -> dict:
 
 
 def build_batch(job: Job, tok, tp, ds: data.Dataset, indices, step: int,
-                f_pad: int | None = None) -> tuple[model.Batch, int]:
+                f_pad: int | None = None, answers: list | None = None) -> tuple[model.Batch, int]:
   """(batch of packed sequences as numpy arrays, real tokens in it), built on the host (the
   caller places it: `jax.device_put` or `sharding.shard_batch`); frames padded to f_pad
   (default the sim's step cap; `run` uses `frame_pad`). With run.mirror_prob, each row is
-  its trajectory mirrored (`mirror_trajectory`) with that chance."""
-  answers = answer_table(tok, job.model.actions, job.run.decision_weight)  # once per batch
+  its trajectory mirrored (`mirror_trajectory`) with that chance. `answers`: the run's
+  `answer_table` (computed here when None; a training loop passes it once)."""
+  if answers is None:
+    answers = answer_table(tok, job.model.actions, job.run.decision_weight)
   rows, rngs = [], []
   for j, i in enumerate(indices):
     rng = np.random.default_rng([job.train.seed, step, j])
@@ -579,9 +581,11 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
   result, t0, step = {}, time.time(), int(state.step)
   step0, tokens = step, 0
 
+  answers = answer_table(tok, cfg.actions, rc.decision_weight)
+
   def next_batch(at: int):
     idx, p = next(it)
-    b, n = build_batch(job, tok, tp, ds, idx, at, f_pad)
+    b, n = build_batch(job, tok, tp, ds, idx, at, f_pad, answers)
     # Straight from host to its devices (no detour through device 0 and back on a mesh).
     return (jax.device_put(b) if mesh is None else sharding.shard_batch(b, mesh)), n, p
 

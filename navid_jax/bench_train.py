@@ -22,7 +22,10 @@ Modes, same model, same `train_state.jit_train_step` (AdamW, clipping), same sta
               per bucket). Its samples/s is that of a pass over every query step of the
               trajectories: samples / sum over buckets of (bucket samples / rows * step time).
 Sequences are padded to a multiple of `--pad-multiple`. Batches are built once on the
-host and reused; timing covers the jitted step only (`bench_model.time_fn`).
+host and reused; timing covers the jitted step only (`bench_model.time_fn`). The packed
+row's `host_pack_ms` is the host's own share, timed apart: packing its B rows
+(`pack_trajectory`) and stacking them (median of 3); training builds the next batch while
+the device runs a step, so a host_pack_ms near step_ms means the host bounds the run.
 
 Model FLOPs per step (what is counted), x6 = forward + backward of weight matmuls:
   LLM        6 * (LLM params - input embedding table; lm_head included, it runs on all T)
@@ -50,6 +53,7 @@ import dataclasses
 import functools
 import json
 import math
+import time
 import traceback
 from typing import Any
 
@@ -155,10 +159,15 @@ def packed_batch(tp, cfg, trajs: list[dict], key, pad_multiple: int) -> tuple[mo
          for tr in trajs]
   real = [sequence.packed_length(tp, [(t, len(p), len(a)) for t, p, a in br]) for br in brs]
   length = _round_up(max(real), pad_multiple)
-  metas = [sequence.pack_trajectory(tp, br, length) for br in brs]
+  times = []
+  for _ in range(3):  # the host's share of a training step: pack every row, stack them
+    t0 = time.perf_counter()
+    metas = [sequence.pack_trajectory(tp, br, length) for br in brs]
+    sequence.stack(metas)
+    times.append(time.perf_counter() - t0)
   n_frames = max(tr['steps'][-1] for tr in trajs) + 1
   stats = dict(seq_len=length, real_tokens=int(sum(real)), frames=n_frames,
-               samples_per_step=int(sum(len(br) for br in brs)))
+               samples_per_step=int(sum(len(br) for br in brs)), host_pack_ms=1e3 * sorted(times)[1])
   return _batch(cfg, metas, [tr['instr'] for tr in trajs], key, n_frames), stats
 
 
@@ -464,7 +473,7 @@ def _cell(v: Any) -> str:
   return str(v)
 
 
-COLUMNS = ['preset', 'mode', 'bucket', 'batch', 'samples_per_step', 'seq_len', 'frames', 'step_ms',
+COLUMNS = ['preset', 'mode', 'bucket', 'batch', 'samples_per_step', 'seq_len', 'frames', 'step_ms', 'host_pack_ms',
            'samples_per_s', 'tokens_per_s', 'tflop_per_step', 'attention', 'mfu_pct', 'mfu_useful_pct',
            'mfu_computed_pct', 'error']
 

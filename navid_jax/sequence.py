@@ -129,37 +129,43 @@ class Template:
 
 
 class _Builder:
-  """Accumulates token records on the host."""
+  """Accumulates token records on the host in blocks: each of a block's 11 fields (the
+  TokenMeta columns, in order) is one value for all its tokens or an array of its length.
+  A block per segment (the prefix, all history frames, a branch), not a Python tuple per
+  token: building a batch's packs was the host-side bound of small-model training."""
 
   def __init__(self, pad_id: int):
     self.pad_id = pad_id
-    self.rows: list[tuple] = []
+    self.blocks: list[tuple[int, int, tuple]] = []  # (offset, length, fields)
+    self.n = 0
 
-  def add(self, ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target=-1, w=0.0):
-    self.rows.append((ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target, w))
+  def add(self, n: int, ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target=-1, w=0.0):
+    self.blocks.append((self.n, n, (ids, src, src_frame, src_tok, kind, frame, branch, cand, pos, target, w)))
+    self.n += n
 
   def finish(self, length: int | None) -> TokenMeta:
-    n = len(self.rows)
+    n = self.n
     if length is None:
       length = n
     if n > length:
       raise ValueError(f'sequence of {n} tokens does not fit the padded length {length}')
     pad = (self.pad_id, SRC_TEXT, 0, 0, PAD, 0, -1, -1, 0, -1, 0.0)
-    rows = self.rows + [pad] * (length - n)
-    cols = list(zip(*rows)) if rows else [[] for _ in range(11)]
-    arrs = [np.asarray(c, np.int32) for c in cols[:10]] + [np.asarray(cols[10], np.float32)]
-    return TokenMeta(*arrs)
+    cols = [np.full(length, v, np.float32 if c == 10 else np.int32) for c, v in enumerate(pad)]
+    for o, m, fields in self.blocks:
+      for col, v in zip(cols, fields):
+        col[o:o + m] = v
+    return TokenMeta(*cols)
 
 
 def _prefix(b: _Builder, tp: Template) -> None:
-  for i, t in enumerate(tp.prefix):
-    b.add(t, SRC_TEXT, 0, 0, PREFIX, 0, -1, -1, i)
+  b.add(tp.P, np.asarray(tp.prefix, np.int32), SRC_TEXT, 0, 0, PREFIX, 0, -1, -1, np.arange(tp.P))
 
 
-def _hist_frame(b: _Builder, tp: Template, k: int) -> None:
-  p0 = tp.hist_pos(k)
-  for j in range(tp.nh):
-    b.add(tp.frame_id, SRC_HIST, k, j, HIST, k, -1, -1, p0 + j)
+def _hist_frames(b: _Builder, tp: Template, count: int) -> None:
+  """History frames 0 .. count-1, in order, tp.nh tokens each."""
+  k = np.repeat(np.arange(count), tp.nh)
+  b.add(count * tp.nh, tp.frame_id, SRC_HIST, k, np.tile(np.arange(tp.nh), count), HIST, k, -1, -1,
+        tp.hist_pos(0) + np.arange(count * tp.nh))
 
 
 def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int],
@@ -172,18 +178,24 @@ def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int
   times in the loss's weighted mean over branches (`model.loss_fn`)."""
   if not scale > 0:
     raise ValueError(f'branch scale must be > 0, got {scale}')
-  pos = tp.hist_pos(t)
-  def text(i):
-    nonlocal pos
-    b.add(i, SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos)
-    pos += 1
-  for i in tp.branch_open:
-    text(i)
-  for j in range(tp.nc):
-    b.add(tp.frame_id, SRC_CUR, t, j, BRANCH, t, branch, -1, pos)
-    pos += 1
-  for i in list(tp.branch_mid) + list(prompt):
-    text(i)
+  head, nc = len(tp.branch_open), tp.nc
+  text = list(tp.branch_mid) + list(prompt)
+  answer = [int(a) for a in answer] if answer else []
+  a0 = head + nc + len(text)                     # the first answer token
+  n = a0 + len(answer)
+  ids = np.empty(n, np.int32)
+  ids[:head] = tp.branch_open
+  ids[head:head + nc] = tp.frame_id
+  ids[head + nc:a0] = text
+  ids[a0:] = answer
+  cur = slice(head, head + nc)
+  src = np.full(n, SRC_TEXT, np.int32)
+  src[cur] = SRC_CUR
+  src_frame = np.zeros(n, np.int32)
+  src_frame[cur] = t
+  src_tok = np.zeros(n, np.int32)
+  src_tok[cur] = np.arange(nc)
+  target, w = -1, 0.0
   if answer:
     if answer_w is None:
       ws = [1.0 / len(answer)] * len(answer)
@@ -193,14 +205,14 @@ def _branch(b: _Builder, tp: Template, t: int, branch: int, prompt: Sequence[int
                          f'got {list(answer_w)}')
       total = float(sum(answer_w))
       ws = [float(x) / total for x in answer_w]
-    ws = [w * float(scale) for w in ws]
-    # The token before each answer token predicts it.
-    last = b.rows[-1]
-    b.rows[-1] = last[:9] + (int(answer[0]), ws[0])
-    for n, a in enumerate(answer):
-      tgt = int(answer[n + 1]) if n + 1 < len(answer) else -1
-      b.add(int(a), SRC_TEXT, 0, 0, BRANCH, t, branch, -1, pos, tgt, ws[n + 1] if tgt >= 0 else 0.0)
-      pos += 1
+    if a0 == 0:
+      raise ValueError('a branch with an answer needs a token before it (template with no current-frame tokens)')
+    # The token before each answer token predicts it; the last (</s>) predicts nothing.
+    target = np.full(n, -1, np.int32)
+    target[a0 - 1:n - 1] = answer
+    w = np.zeros(n, np.float32)
+    w[a0 - 1:n - 1] = [x * float(scale) for x in ws]
+  b.add(n, ids, src, src_frame, src_tok, BRANCH, t, branch, -1, tp.hist_pos(t) + np.arange(n), target, w)
 
 
 def window(tp: Template, t: int) -> range:
@@ -218,8 +230,7 @@ def build_step(tp: Template, t: int, prompt: Sequence[int], answer: Sequence[int
     raise ValueError(f'step t must be >= 0, got {t}')
   b = _Builder(tp.pad_id)
   _prefix(b, tp)
-  for k in range(t):  # all earlier frames: their keys depend on their own windows, recursively
-    _hist_frame(b, tp, k)
+  _hist_frames(b, tp, t)  # all earlier frames: their keys depend on their own windows, recursively
   _branch(b, tp, t, 0, prompt, answer)
   return b.finish(length)
 
@@ -239,8 +250,7 @@ def pack_trajectory(tp: Template, branches: Sequence[tuple], length: int | None 
     raise ValueError(f'branch frames must be >= 0, got {ts}')
   b = _Builder(tp.pad_id)
   _prefix(b, tp)
-  for k in range(max(ts)):
-    _hist_frame(b, tp, k)
+  _hist_frames(b, tp, max(ts))
   for q, (t, prompt, answer, *extra) in enumerate(branches):
     if len(extra) > 2:
       raise ValueError(f'a branch is (t, prompt, answer[, answer_weights[, scale]]), got {len(extra) + 3} fields')

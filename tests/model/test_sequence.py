@@ -176,3 +176,47 @@ def test_answer_weights_reweight_token_losses(setup):
   np.testing.assert_allclose(float(_loss(params, cfg, b)[0]), want, rtol=1e-5)
   with pytest.raises(ValueError, match='answer_w'):
     sequence.pack_trajectory(tp, [(t, p, a, rel[:-1])], LEN)
+
+
+def _reference_pack(tp, branches, length):
+  """The layout rules of `sequence.pack_trajectory` written one token at a time (the
+  module doc's spec), to check the block builder against."""
+  rows = [(t, sequence.SRC_TEXT, 0, 0, sequence.PREFIX, 0, -1, -1, i, -1, 0.0) for i, t in enumerate(tp.prefix)]
+  for k in range(max(br[0] for br in branches)):
+    rows += [(tp.frame_id, sequence.SRC_HIST, k, j, sequence.HIST, k, -1, -1, tp.hist_pos(k) + j, -1, 0.0)
+             for j in range(tp.nh)]
+  for q, (t, prompt, answer, *extra) in enumerate(branches):
+    rel = extra[0] if extra and extra[0] is not None else [1.0] * len(answer)
+    scale = extra[1] if len(extra) > 1 else 1.0
+    ws = [r / sum(rel) * scale for r in rel]
+    toks = ([(i, sequence.SRC_TEXT, 0, 0) for i in tp.branch_open] +
+            [(tp.frame_id, sequence.SRC_CUR, t, j) for j in range(tp.nc)] +
+            [(i, sequence.SRC_TEXT, 0, 0) for i in list(tp.branch_mid) + list(prompt) + list(answer)])
+    a0 = len(toks) - len(answer)
+    for n, (i, src, f, j) in enumerate(toks):
+      tgt, w = (answer[n - a0 + 1], ws[n - a0 + 1]) if a0 - 1 <= n < len(toks) - 1 else (-1, 0.0)
+      rows.append((i, src, f, j, sequence.BRANCH, t, q, -1, tp.hist_pos(t) + n, tgt, w))
+  rows += [(tp.pad_id, sequence.SRC_TEXT, 0, 0, sequence.PAD, 0, -1, -1, 0, -1, 0.0)] * (length - len(rows))
+  cols = list(zip(*rows))
+  return sequence.TokenMeta(*[np.asarray(c, np.int32) for c in cols[:10]], np.asarray(cols[10], np.float32))
+
+
+@pytest.mark.parametrize('overrides', [{}, dict(use_nav_token=False), dict(use_his_obs_tokens=False),
+                                       dict(history_grid=1, use_context_token=False)])
+def test_block_builder_matches_the_token_by_token_layout(setup, overrides):
+  tok = setup[0]
+  from navid_jax.config import get_config
+  tp = sequence.Template.build(tok, get_config('tiny', **overrides))
+  rng = np.random.default_rng(0)
+  for _ in range(12):
+    branches = []
+    for _ in range(int(rng.integers(1, 5))):
+      t, p = int(rng.integers(0, 20)), [int(x) for x in rng.integers(5, 400, rng.integers(0, 30))]
+      a = [int(x) for x in rng.integers(5, 400, rng.integers(1, 7))]
+      extra = [(), ([float(x) for x in rng.uniform(0.1, 3, len(a))],), (None, float(rng.uniform(0.2, 4)))][rng.integers(3)]
+      branches.append((t, p, a, *extra))
+    n = sequence.packed_length(tp, [(b[0], len(b[1]), len(b[2])) for b in branches])
+    got, want = sequence.pack_trajectory(tp, branches, n + 7), _reference_pack(tp, branches, n + 7)
+    for field, g, w in zip(sequence.TokenMeta._fields, got, want):
+      assert g.dtype == w.dtype, field
+      np.testing.assert_array_equal(g, w, err_msg=field)

@@ -108,6 +108,7 @@ def test_main_writes_table_and_json(stub_step, tmp_path, capsys):
   assert sum(m == 'per_sample' for m, _ in modes) == 3  # 2 buckets + the pass
   assert all(r['samples_per_s'] > 0 and r['mfu_pct'] > 0 for r in rows)
   assert rows[0]['samples_per_step'] == 3 and rows[1]['samples_per_step'] == 3  # batch * queries
+  assert rows[0]['host_pack_ms'] > 0 and 'host_pack_ms' not in rows[1]  # the packed row's host share
   s = saved['summary']['tiny']
   assert s['speedup'] == pytest.approx(res['summary']['tiny']['speedup']) and s['flop_ratio'] > 0
   assert saved['matmul_peak']['flops_per_s'] > 0 and saved['matmul_peak_end']['flops_per_s'] > 0
