@@ -500,7 +500,8 @@ def action_shares(chosen: np.ndarray, acfg) -> dict[str, float]:
 
 # ---- curves ------------------------------------------------------------------------------
 
-TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s', 'answer_loss', 'frame_loss', 'frame_acc')
+TB_TRAIN = ('loss', 'answer_acc', 'lr', 'grad_norm', 'tok_per_s', 'host_ms', 'wait_ms', 'answer_loss', 'frame_loss',
+            'frame_acc')
 TB_EVAL = ('sr', 'sr_lo', 'sr_hi', 'spl', 'ne', 'os', 'tl', 'ndtw', 'steps', 'act_stop', 'act_forward', 'act_turn',
            'agree', 'agree_prior', 'agree_prev_prior', 'agree_stop', 'agree_false_stop', 'agree_train', 'agree_train_prior',
            'agree_train_prev_prior', 'agree_train_stop', 'agree_train_false_stop')
@@ -590,20 +591,30 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
     return (jax.device_put(b) if mesh is None else sharding.shard_batch(b, mesh)), n, p
 
   nxt = next_batch(step) if step < tcfg.total_steps else None
+  host_s = wait_s = 0.0   # since the last progress record: building batches / waiting on the device
+  since = step
   while step < tcfg.total_steps:
     batch, batch_tokens, pos = nxt
     state, m = step_fn(state, batch)
     # The next batch is built on the host while the device runs this step (dispatch is async).
+    th = time.perf_counter()
     nxt = next_batch(step + 1) if step + 1 < tcfg.total_steps else None
+    tw = time.perf_counter()
     train_state.raise_if_non_finite(m, step)
+    host_s, wait_s = host_s + tw - th, wait_s + time.perf_counter() - tw
     step += 1
     tokens += batch_tokens
     if step % rc.log_every == 0 or step == 1:
       el = time.time() - t0
       eta = el / max(step - step0, 1) * (tcfg.total_steps - step)
+      # host_ms near the step time and wait_ms near 0: the host's batch building bounds the run
+      n_since = step - since
       rec = dict(step=step, loss=float(m['loss']), answer_acc=float(m['token_acc']), lr=float(m['lr']),
                  grad_norm=float(m['grad_norm']), tok_per_s=round(tokens / max(el, 1e-9)),
-                 sec=round(el, 1), eta_s=round(eta))
+                 sec=round(el, 1), eta_s=round(eta), host_ms=round(1e3 * host_s / n_since, 2),
+                 wait_ms=round(1e3 * wait_s / n_since, 2))
+      host_s = wait_s = 0.0
+      since = step
       rec.update({k: float(m[k]) for k in ('answer_loss', 'frame_loss', 'frame_acc') if k in m})
       log(f'[{step}/{tcfg.total_steps}] ' + ' '.join(
           f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in rec.items() if k != 'step'))

@@ -70,7 +70,11 @@ def test_collection_training_and_evaluation(runs):
   sc = tblog.read_scalars(str(b))
   assert [s for s, _ in sc['train/loss']] == [1, 2, 3, 4]
   np.testing.assert_allclose([v for _, v in sc['train/loss']], [_losses(b)[k] for k in (1, 2, 3, 4)], rtol=1e-6)
-  assert {'train/answer_acc', 'train/lr', 'train/tok_per_s', 'eval/sr', 'eval/spl', 'eval/ne', 'eval/os'} <= set(sc)
+  assert {'train/answer_acc', 'train/lr', 'train/tok_per_s', 'train/host_ms', 'train/wait_ms', 'eval/sr', 'eval/spl',
+          'eval/ne', 'eval/os'} <= set(sc)
+  # the host's share of each step (the next batch's build: steps 1-3 build one, step 4 none) and the wait on the device
+  host = [v for _, v in sc['train/host_ms']]
+  assert min(host[:3]) > 0.1 > host[3] and all(v >= 0 for _, v in sc['train/wait_ms'])
   assert sc['eval/sr'] == [(4, pytest.approx(res_b['sr']))]
   # agreement along the expert's path (a second rollout, the expert driving)
   for r in (res_a, res_b):
