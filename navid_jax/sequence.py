@@ -132,7 +132,7 @@ class _Builder:
   """Accumulates token records on the host in blocks: each of a block's 11 fields (the
   TokenMeta columns, in order) is one value for all its tokens or an array of its length.
   A block per segment (the prefix, all history frames, a branch), not a Python tuple per
-  token: building a batch's packs was the host-side bound of small-model training."""
+  token: the per-token form was most of the host's time building a `tiny` training batch."""
 
   def __init__(self, pad_id: int):
     self.pad_id = pad_id
