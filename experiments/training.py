@@ -587,6 +587,7 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
   def next_batch(at: int):
     idx, p = next(it)
     b, n = build_batch(job, tok, tp, ds, idx, at, f_pad, answers)
+    model.check_loss_targets(cfg, b.meta)  # on the host, before it goes to the device
     # Straight from host to its devices (no detour through device 0 and back on a mesh).
     return (jax.device_put(b) if mesh is None else sharding.shard_batch(b, mesh)), n, p
 

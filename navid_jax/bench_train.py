@@ -29,7 +29,8 @@ the device runs a step, so a host_pack_ms near step_ms means the host bounds the
 
 Model FLOPs per step (what is counted), x6 = forward + backward of weight matmuls:
   LLM        6 * (LLM params - input embedding table; lm_head included, it runs on all T)
-             * B * T (padded T, as computed)
+             * B * T (padded T, as computed); with model.loss_targets = K > 0 the lm_head's
+             share counts B * min(K, T) tokens (the head runs on the gathered targets)
   LLM attn   12 * L * B * T^2 * D: QK^T and PV (2 T^2 D each, forward) x3, over the dense
              [T, T] mask; `mfu_useful_pct` counts only the allowed pairs (mask density
              of row 0) instead, `mfu_computed_pct` the pairs the kernels compute (all of
@@ -148,7 +149,9 @@ def _frames(key: jax.Array, cfg: NaVidConfig, b: int, f: int) -> jax.Array:
 
 
 def _batch(cfg, metas, instr_rows, key, n_frames) -> model.Batch:
-  meta = jax.tree_util.tree_map(jnp.asarray, sequence.stack(metas))
+  host = sequence.stack(metas)
+  model.check_loss_targets(cfg, host)  # model.loss_targets too small for a row: say so, not time NaNs
+  meta = jax.tree_util.tree_map(jnp.asarray, host)
   ids, msk = _instr(cfg, instr_rows)
   return model.Batch(meta, _frames(key, cfg, len(metas), n_frames), ids, msk)
 
@@ -202,6 +205,7 @@ def flop_counts(params: model.Params) -> dict[str, int]:
   out['qformer'] = _count(params.get('qformer', {}), ('word_embeddings', 'position_embeddings',
                                                       'query_tokens'))
   out['context'] = _count(params.get('context', {}))
+  out['lm_head'] = _count(params['llm'].get('lm_head', {}))  # also in 'llm'
   return out
 
 
@@ -213,6 +217,8 @@ def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames:
     raise ValueError(f"step_flops counts the patch stem only (vision.stem='patch'), got {v.stem!r}")
   tv = v.num_patches + 1
   llm = 6.0 * counts['llm'] * b * t
+  if cfg.loss_targets > 0:  # the head runs on the gathered target tokens only
+    llm -= 6.0 * counts.get('lm_head', 0) * b * (t - min(cfg.loss_targets, t))
   attn = 12.0 * c.depth * b * t * t * c.width
   per_frame = (6.0 * counts['vision'] * tv + 12.0 * v.depth * tv * tv * v.width
                + 6.0 * counts['projector'] * (cfg.history_grid ** 2 + cfg.current_grid ** 2))

@@ -168,6 +168,13 @@ class NaVidConfig:
   # feature counts), or 'mean', their mean (D: the tower must put the action into every token,
   # where any attention over the frame's tokens finds it, as the previous-primitive embedding).
   frame_aux_pool: str = 'flat'
+  # > 0: the training loss gathers at most this many target tokens per packed row (the answer
+  # tokens: 5-8% of a `base` pack) and runs the LM head and its log-softmax on those alone,
+  # instead of on every token; the same loss (tested). A row with more targets is an error:
+  # `model.check_loss_targets` raises naming the count on a host batch, and inside the step
+  # the loss turns non-finite, so the loop stops without saving (metric 'targets_over').
+  # 0: the head over every token.
+  loss_targets: int = 0
   history_capacity: int = 64     # frames kept in the history window (ring buffer)
   max_instruction_len: int = 96  # tokens; longer instructions keep their end
   max_answer_len: int = 16       # tokens of an answer (action sentence) incl. </s>
@@ -200,6 +207,8 @@ class NaVidConfig:
       raise ValueError(f'frame_aux_weight={self.frame_aux_weight} must be >= 0 (0 = no frame head)')
     if self.frame_aux_pool not in FRAME_AUX_POOLS:
       raise ValueError(f'frame_aux_pool={self.frame_aux_pool!r} unknown; expected one of {FRAME_AUX_POOLS}')
+    if not isinstance(self.loss_targets, int) or self.loss_targets < 0:
+      raise ValueError(f'loss_targets={self.loss_targets!r} must be an int >= 0 (0 = the head over every token)')
 
   @property
   def compute_dtype(self) -> Any:

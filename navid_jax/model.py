@@ -236,6 +236,33 @@ class Batch(NamedTuple):
   frame_kind: Any = None
 
 
+def gather_targets(hidden_BTD: jax.Array, tgt_BT: jax.Array, w_BT: jax.Array, k: int):
+  """The first k positions of each row with a target (tgt >= 0), in order: (hidden [B,k,D],
+  targets [B,k] (-1 on the padding slots), weights [B,k] (0 there), the most targets any row
+  has beyond k (i32, 0 when none was dropped)). A stable sort of the no-target flag puts the
+  target positions first; k past the row length takes the whole row."""
+  k = min(k, tgt_BT.shape[-1])
+  has = tgt_BT >= 0
+  idx = jnp.argsort((~has).astype(jnp.int32), axis=-1, stable=True)[:, :k]
+  keep = jnp.take_along_axis(has, idx, -1)
+  h = jnp.take_along_axis(hidden_BTD, idx[..., None], axis=1)
+  t = jnp.where(keep, jnp.take_along_axis(tgt_BT, idx, -1), -1)
+  w = jnp.where(keep, jnp.take_along_axis(w_BT, idx, -1), 0.0)
+  over = jnp.max(jnp.sum(has, -1)) - k
+  return h, t, w, jnp.maximum(over, 0).astype(jnp.int32)
+
+
+def check_loss_targets(cfg: NaVidConfig, meta: sequence.TokenMeta) -> None:
+  """With cfg.loss_targets > 0 and a host (numpy) batch: raise if a row has more target
+  tokens than that bound (inside a jitted step the loss turns non-finite instead)."""
+  if cfg.loss_targets <= 0 or not isinstance(meta.target, np.ndarray):
+    return
+  n = int(np.max(np.sum(meta.target >= 0, -1), initial=0))
+  if n > cfg.loss_targets:
+    raise ValueError(f'model.loss_targets={cfg.loss_targets}: a packed row has {n} target tokens; '
+                     f'set it to at least {n} (or 0 for the head over every token)')
+
+
 def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, dict]:
   """Next-token cross-entropy on answer tokens only: sum_i w_i CE_i / sum_i w_i, where
   w = 1/len(answer) per branch, so the loss is the mean over branches of each branch's
@@ -251,6 +278,9 @@ def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, 
   _, hidden = forward_sequence(params, cfg, batch.meta, hist, cur, return_logits=False)
   tgt = jnp.asarray(batch.meta.target)
   w = jnp.asarray(batch.meta.loss_w) * (tgt >= 0)
+  over = None
+  if cfg.loss_targets > 0:  # the head on the target tokens only (the same sums)
+    hidden, tgt, w, over = gather_targets(hidden, tgt, w, cfg.loss_targets)
   logits = llm.logits_from_hidden(params['llm'], cfg.llm, hidden)
   logp = jax.nn.log_softmax(logits, axis=-1)
   ce = -jnp.take_along_axis(logp, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
@@ -259,6 +289,9 @@ def loss_fn(params: Params, cfg: NaVidConfig, batch: Batch) -> tuple[jax.Array, 
   correct = (jnp.argmax(logits, -1) == tgt) & (w > 0)
   tok_acc = jnp.sum(correct) / jnp.maximum(jnp.sum(w > 0), 1)
   metrics = {'loss': loss, 'token_acc': tok_acc, 'branches': jnp.sum(w)}
+  if over is not None:
+    loss = jnp.where(over > 0, jnp.nan, loss)  # targets were dropped: stop the run, save nothing
+    metrics.update(loss=loss, targets_over=over)
   if aux:
     lab = jnp.asarray(batch.frame_kind, jnp.int32)
     fl = frame_logits(params, cfg, enc[2])

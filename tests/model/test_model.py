@@ -1,4 +1,5 @@
 """Whole-model properties: navid_7b size by eval_shape, frame encoding shapes and switches."""
+import dataclasses
 import importlib.util
 import pathlib
 
@@ -7,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navid_jax import model
+from navid_jax import actions, model, sequence
 from navid_jax.config import get_config
 
 _spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
@@ -132,3 +133,59 @@ def test_frame_head_on_the_mean_token():
   np.testing.assert_allclose(np.asarray(model.frame_logits(p, cfg, grid)), want, rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="frame_aux_pool='max'"):
     get_config('tiny', frame_aux_pool='max')
+
+
+def _two_row_batch(cfg):
+  """Two packed rows of different lengths (4 and 3 queries), padded to one length."""
+  tok = helpers.tokenizer()
+  tp = sequence.Template.build(tok, cfg)
+  ins = tok.encode_instruction(helpers.TEXTS[1], cfg.max_instruction_len)
+  brs = [[(t, tp.nav_prompt(ins[:8]), actions.answer_ids(tok, actions.action_from_index(t % 10))) for t in q]
+         for q in ((0, 3, 6, 9), (1, 2, 5))]
+  n = max(sequence.pack_trajectory(tp, br).ids.shape[0] for br in brs) + 8
+  meta = sequence.stack([sequence.pack_trajectory(tp, br, n) for br in brs])
+  pix = np.random.default_rng(0).integers(0, 256, (2, 10, 32, 32, 3)).astype(np.uint8)
+  ids, msk = helpers.instruction_arrays(cfg, [ins, ins[:5]])
+  return model.Batch(meta, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk))
+
+
+def test_loss_on_gathered_targets_equals_the_full_head():
+  """model.loss_targets=K: the head on the first K target tokens of each row gives the same
+  loss, token accuracy and gradients as the head over every token, as long as no row has more
+  than K targets; past K the loss is NaN (the loop stops, saving nothing) and a host batch
+  is refused by name."""
+  cfg0, p = helpers.tiny()
+  batch = _two_row_batch(cfg0)
+  counts = np.sum(batch.meta.target >= 0, -1)
+  assert counts[0] != counts[1] and counts.min() > 0
+  f = jax.jit(jax.value_and_grad(model.loss_fn, has_aux=True), static_argnums=1)
+  lf = jax.jit(model.loss_fn, static_argnums=1)
+  (l0, m0), g0 = f(p, cfg0, batch)
+  for k in (int(counts.max()), batch.meta.target.shape[-1] + 100):  # exactly enough; more than the row
+    cfg = dataclasses.replace(cfg0, loss_targets=k)
+    model.check_loss_targets(cfg, batch.meta)
+    l, m = lf(p, cfg, batch)
+    np.testing.assert_allclose(float(l), float(l0), rtol=1e-6)
+    np.testing.assert_allclose(float(m['branches']), float(m0['branches']), rtol=1e-6)
+    assert float(m['token_acc']) == float(m0['token_acc']) and int(m['targets_over']) == 0
+  (_, m), g = f(p, dataclasses.replace(cfg0, loss_targets=int(counts.max())), batch)
+  for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g0)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+  small = dataclasses.replace(cfg0, loss_targets=int(counts.max()) - 1)
+  l, m = lf(p, small, batch)
+  assert np.isnan(float(l)) and int(m['targets_over']) == 1
+  with pytest.raises(ValueError, match=f'loss_targets={int(counts.max()) - 1}: a packed row has {int(counts.max())}'):
+    model.check_loss_targets(small, batch.meta)
+  with pytest.raises(ValueError, match='loss_targets=-1'):
+    get_config('tiny', loss_targets=-1)
+
+
+def test_gather_targets_keeps_order_and_pads():
+  h = jnp.arange(2 * 6 * 1, dtype=jnp.float32).reshape(2, 6, 1)
+  tgt = jnp.array([[-1, 7, -1, 8, 9, -1], [4, -1, -1, -1, -1, -1]])
+  w = jnp.where(tgt >= 0, 0.5, 0.0)
+  hh, t, ww, over = model.gather_targets(h, tgt, w, 3)
+  np.testing.assert_array_equal(np.asarray(t), [[7, 8, 9], [4, -1, -1]])
+  np.testing.assert_array_equal(np.asarray(hh)[..., 0], [[1, 3, 4], [6, 7, 8]])
+  np.testing.assert_array_equal(np.asarray(ww), [[0.5, 0.5, 0.5], [0.5, 0, 0]])
+  assert int(over) == 0 and int(model.gather_targets(h, tgt, w, 2)[3]) == 1

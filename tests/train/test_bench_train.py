@@ -2,6 +2,7 @@
 preset. The fast tests stub the jitted train step (no XLA compile of the model): batch
 building, the FLOP model, the table/JSON/summary and error recording. The `slow` test runs
 the real train step end to end."""
+import dataclasses
 import json
 
 import jax
@@ -60,6 +61,10 @@ def test_batches():
   assert np.isclose(float(jnp.sum(b.meta.loss_w * (b.meta.target >= 0))), 6.0)
   d = bench_train.mask_density(b.meta, cfg.history_capacity)
   assert 0 < d < 0.5  # branches do not see each other: most of the dense mask is empty
+  most = int(np.max(np.sum(np.asarray(b.meta.target) >= 0, -1)))
+  bench_train.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most), trajs, key, 64)
+  with pytest.raises(ValueError, match=f'loss_targets={most - 1}: a packed row has {most} target'):
+    bench_train.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most - 1), trajs, key, 64)
   samples = [(trajs[0], 0), (trajs[1], 2)]
   b2, st2 = bench_train.per_sample_batch(tp, cfg, samples, key, 64)
   assert b2.frames.shape[:2] == (2, 8) and st2['t_max'] == 7 and st2['samples_per_step'] == 2
@@ -78,6 +83,9 @@ def test_step_flops_formula():
   assert np.isclose(f2['useful'], f2['total'] - 0.5 * f2['attn']) and f2['computed'] == f2['total']
   f3 = bench_train.step_flops(cfg, counts, 2, 100, 3, mask_density=0.5, computed_density=0.75)
   assert np.isclose(f3['computed'], f3['total'] - 0.25 * f3['attn'])
+  assert counts['lm_head'] == cfg.llm.width * cfg.llm.vocab_size
+  f4 = bench_train.step_flops(dataclasses.replace(cfg, loss_targets=30), counts, 2, 100, 3)
+  assert f4['llm'] == f2['llm'] - 6 * counts['lm_head'] * 2 * 70 and f4['attn'] == f2['attn']
 
 
 def test_attention_plan():
