@@ -472,8 +472,10 @@ def _json_item(run_dir: str | os.PathLike, name: str, step: int | None) -> dict:
 def raise_if_non_finite(metrics: dict, step: int) -> None:
   """The loop's fail-fast check on `train_step` metrics (syncs with the device)."""
   if not bool(metrics['finite']):
+    over = int(metrics.get('targets_over', 0))
+    why = (f' (a packed row had {over} target tokens past model.loss_targets: raise it)' if over > 0 else '')
     raise FloatingPointError(f'non-finite loss {float(metrics["loss"])} or grad norm '
-                             f'{float(metrics["grad_norm"])} at step {step}; the state was not updated')
+                             f'{float(metrics["grad_norm"])} at step {step}{why}; the state was not updated')
 
 
 def load_run_config(run_dir: str | os.PathLike, step: int | None = None

@@ -273,3 +273,12 @@ def test_sigkill_mid_save_never_picked_up(tmp_path):
   assert (state.params['w'] == s).all() and (state.opt_state['m'] == -s).all()
   assert state.rng.tolist() == [s, 7] and extra == {'data': {'epoch': s, 'offset': 3 * s}}
   assert mid_save >= 1, 'no kill landed inside a save; the test proved nothing'
+
+
+def test_non_finite_error_names_the_step_and_a_target_overflow():
+  m = dict(finite=np.bool_(False), loss=np.float32(np.nan), grad_norm=np.float32(1.0))
+  with pytest.raises(FloatingPointError, match=r'at step 7; the state was not updated'):
+    ts.raise_if_non_finite(m, 7)
+  with pytest.raises(FloatingPointError, match=r'at step 7 \(a packed row had 3 target tokens past model.loss_targets'):
+    ts.raise_if_non_finite(dict(m, targets_over=np.int32(3)), 7)
+  ts.raise_if_non_finite(dict(m, finite=np.bool_(True)), 7)
