@@ -159,18 +159,16 @@ def test_loss_on_gathered_targets_equals_the_full_head():
   counts = np.sum(batch.meta.target >= 0, -1)
   assert counts[0] != counts[1] and counts.min() > 0
   f = jax.jit(jax.value_and_grad(model.loss_fn, has_aux=True), static_argnums=1)
-  lf = jax.jit(model.loss_fn, static_argnums=1)
   (l0, m0), g0 = f(p, cfg0, batch)
-  for k in (int(counts.max()), batch.meta.target.shape[-1] + 100):  # exactly enough; more than the row
-    cfg = dataclasses.replace(cfg0, loss_targets=k)
-    model.check_loss_targets(cfg, batch.meta)
-    l, m = lf(p, cfg, batch)
-    np.testing.assert_allclose(float(l), float(l0), rtol=1e-6)
-    np.testing.assert_allclose(float(m['branches']), float(m0['branches']), rtol=1e-6)
-    assert float(m['token_acc']) == float(m0['token_acc']) and int(m['targets_over']) == 0
-  (_, m), g = f(p, dataclasses.replace(cfg0, loss_targets=int(counts.max())), batch)
+  cfg = dataclasses.replace(cfg0, loss_targets=int(counts.max()))  # exactly enough for the longer row
+  model.check_loss_targets(cfg, batch.meta)
+  (l, m), g = f(p, cfg, batch)
+  np.testing.assert_allclose(float(l), float(l0), rtol=1e-6)
+  np.testing.assert_allclose(float(m['branches']), float(m0['branches']), rtol=1e-6)
+  assert float(m['token_acc']) == float(m0['token_acc']) and int(m['targets_over']) == 0
   for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g0)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+  lf = jax.jit(model.loss_fn, static_argnums=1)
   small = dataclasses.replace(cfg0, loss_targets=int(counts.max()) - 1)
   l, m = lf(p, small, batch)
   assert np.isnan(float(l)) and int(m['targets_over']) == 1
@@ -189,3 +187,6 @@ def test_gather_targets_keeps_order_and_pads():
   np.testing.assert_array_equal(np.asarray(hh)[..., 0], [[1, 3, 4], [6, 7, 8]])
   np.testing.assert_array_equal(np.asarray(ww), [[0.5, 0.5, 0.5], [0.5, 0, 0]])
   assert int(over) == 0 and int(model.gather_targets(h, tgt, w, 2)[3]) == 1
+  hh, t, ww, over = model.gather_targets(h, tgt, w, 10)  # a bound past the row: the whole row
+  assert hh.shape == (2, 6, 1) and int(over) == 0 and float(jnp.sum(ww)) == 2.0
+  np.testing.assert_array_equal(np.asarray(t)[0, :3], [7, 8, 9])
