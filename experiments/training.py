@@ -407,7 +407,7 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
   row's branches (`row_pack`, with the row's generator from `rngs`), its frames padded to
   f_pad, the instructions padded. With `rngs` (one generator a row) and
   run.prev_dropout > 0, each frame's previous primitive is blanked with that chance;
-  without them, none is."""
+  without them, none is. With model.loss_targets, a row with more targets is refused."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, prev, kinds = [], [], [], []
@@ -433,6 +433,7 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
   for b, (_, r, _) in enumerate(rows):
     iid[b, :len(r)], msk[b, :len(r)] = r, True
   meta = sequence.stack(metas)
+  model.check_loss_targets(cfg, meta)  # a bound too small for a row: said here, not a NaN step later
   return (model.Batch(meta, np.stack(frames), iid, msk, np.stack(prev) if prev else None,
                       np.stack(kinds) if kinds else None),
           int(np.sum(meta.kind != sequence.PAD)))
@@ -587,7 +588,6 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
   def next_batch(at: int):
     idx, p = next(it)
     b, n = build_batch(job, tok, tp, ds, idx, at, f_pad, answers)
-    model.check_loss_targets(cfg, b.meta)  # on the host, before it goes to the device
     # Straight from host to its devices (no detour through device 0 and back on a mesh).
     return (jax.device_put(b) if mesh is None else sharding.shard_batch(b, mesh)), n, p
 

@@ -218,7 +218,7 @@ def step_flops(cfg: NaVidConfig, counts: dict[str, int], b: int, t: int, frames:
   tv = v.num_patches + 1
   llm = 6.0 * counts['llm'] * b * t
   if cfg.loss_targets > 0:  # the head runs on the gathered target tokens only
-    llm -= 6.0 * counts.get('lm_head', 0) * b * (t - min(cfg.loss_targets, t))
+    llm -= 6.0 * counts['lm_head'] * b * (t - min(cfg.loss_targets, t))
   attn = 12.0 * c.depth * b * t * t * c.width
   per_frame = (6.0 * counts['vision'] * tv + 12.0 * v.depth * tv * tv * v.width
                + 6.0 * counts['projector'] * (cfg.history_grid ** 2 + cfg.current_grid ** 2))

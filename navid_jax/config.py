@@ -171,8 +171,8 @@ class NaVidConfig:
   # > 0: the training loss gathers at most this many target tokens per packed row (the answer
   # tokens: 5-8% of a `base` pack) and runs the LM head and its log-softmax on those alone,
   # instead of on every token; the same loss (tested). A row with more targets is an error:
-  # `model.check_loss_targets` raises naming the count on a host batch, and inside the step
-  # the loss turns non-finite, so the loop stops without saving (metric 'targets_over').
+  # the batch builders raise naming the count (`model.check_loss_targets`), and inside the
+  # step the loss turns non-finite, so the loop stops without saving (metric 'targets_over').
   # 0: the head over every token.
   loss_targets: int = 0
   history_capacity: int = 64     # frames kept in the history window (ring buffer)

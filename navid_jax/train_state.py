@@ -263,15 +263,9 @@ def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding
   key_cfg = step_config(tcfg)
   if mesh is None:
     f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
-    step = lambda state, batch: f(state, batch, model_cfg, key_cfg, None, total)
-  else:
-    sharded = _sharded_step(model_cfg, key_cfg, mesh, rules)
-    step = lambda state, batch: sharded(state, batch, total)
-
-  def checked(state, batch):
-    model.check_loss_targets(model_cfg, batch.meta)  # a host batch only (free); on device see loss_fn
-    return step(state, batch)
-  return checked
+    return lambda state, batch: f(state, batch, model_cfg, key_cfg, None, total)
+  step = _sharded_step(model_cfg, key_cfg, mesh, rules)
+  return lambda state, batch: step(state, batch, total)
 
 
 def step_config(tcfg: TrainConfig) -> TrainConfig:

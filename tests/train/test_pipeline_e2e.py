@@ -127,6 +127,10 @@ def test_loss_falls_on_collected_data(runs):
   per_sample = [one([b]) for b in br]
   np.testing.assert_allclose(packed, np.mean(per_sample), rtol=2e-5)
   assert np.std(per_sample) > 1e-4   # the branches differ: the mean is not trivially equal
+  # model.loss_targets below a row's target count: the batch builder refuses it, naming both
+  tight = dataclasses.replace(job, model=dataclasses.replace(job.model, loss_targets=1))
+  with pytest.raises(ValueError, match=r'model.loss_targets=1: a packed row has \d+ target tokens'):
+    training.rows_batch(tight, tp, [(traj, ins, br)], batch.frames.shape[1])
 
 
 def test_prev_action_batches_carry_the_executed_primitives(runs):
