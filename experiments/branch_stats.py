@@ -3,7 +3,7 @@
 
 For the run's stored dataset (DIR/data, DIR/tokenizer.json) and its config (the preset and
 overrides the run was started with), each trajectory's action branches are drawn `--draws`
-times as training draws them (`training.traj_branches`, then `training.row_pack`), and the
+times as training draws them (`batches.traj_branches`, then `batches.row_pack`), and the
 share of stop / forward / left / right answers is counted three ways: among the query
 labels of the data, among the drawn branches, and among the branches a row keeps (what
 the loss sees). A kind kept much rarer than it is labelled is one the model barely learns:
@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from experiments import training
+from experiments import batches, training
 from navid_jax import actions, data, sequence, train_state
 from navid_jax.config import override, replace_nested
 
@@ -34,7 +34,7 @@ def branch_shares(job: training.Job, tok, trajs, draws: int = 4, seed: int = 0) 
     raise ValueError(f'draws must be >= 1, got {draws}')
   job = replace_nested(job, {'run': dict(reasoning_ratio=0.0, qa_ratio=0.0)})
   tp = sequence.Template.build(tok, job.model)
-  answers = training.answer_table(tok, job.model.actions, job.run.decision_weight)
+  answers = batches.answer_table(tok, job.model.actions, job.run.decision_weight)
   kind_of = lambda idx: actions.kinds_of(idx, job.model.actions)
   counts = {w: np.zeros(len(KINDS)) for w in ('labels', 'drawn', 'kept')}
   rows = drawn = kept = packs = 0
@@ -43,9 +43,9 @@ def branch_shares(job: training.Job, tok, trajs, draws: int = 4, seed: int = 0) 
     counts['labels'] += np.bincount(kind_of(np.asarray(traj['action'])[q]), minlength=len(KINDS))
     for d in range(draws):
       rng = np.random.default_rng([seed, i, d])
-      _, br = training.traj_branches(job, tok, tp, traj, rng, answers=answers)
+      _, br = batches.traj_branches(job, tok, tp, traj, rng, answers=answers)
       label = {int(b[0]): int(traj['action'][b[0]]) for b in br}
-      pack = training.row_pack(job, tp, br, rng)
+      pack = batches.row_pack(job, tp, br, rng)
       ts = np.unique(pack.frame[pack.kind == sequence.BRANCH]).astype(int)
       counts['drawn'] += np.bincount(kind_of(list(label.values())), minlength=len(KINDS))
       counts['kept'] += np.bincount(kind_of([label[t] for t in ts]), minlength=len(KINDS))

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import pipeline, run_dirs, training
+from experiments import batches, pipeline, run_dirs, training
 from navid_jax import actions, model, sequence
 from navid_jax import data as data_lib
 from sim import instructions
@@ -114,7 +114,7 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
   for i in range(0, len(rows), rows_per_call):
     chunk = rows[i:i + rows_per_call]
     chunk = chunk + [chunk[-1]] * (rows_per_call - len(chunk))    # fixed shape: one compile
-    batch, _ = training.rows_batch(job, tp, [r for r, _ in chunk])
+    batch, _ = batches.rows_batch(job, tp, [r for r, _ in chunk])
     out, cnt = (np.asarray(x) for x in fn(params, jax.device_put(batch), max_branches))
     for j, (_, (b, keys)) in enumerate(chunk):
       for k, key in enumerate(keys):

@@ -2,10 +2,10 @@
 mirrored (`python -m experiments.row_loss`).
 
 The first `--rows` trajectories of the run's dataset, packed as training packs them
-(`training.traj_branches` and `rows_batch`, with the preset's run settings and the `--set`
+(`batches.traj_branches` and `rows_batch`, with the preset's run settings and the `--set`
 overrides of the training command: the branch draw, `run.max_branches`; action packs only), go
 through the model twice: unmirrored (`run.mirror_prob` 0) and every row mirrored
-(`training.mirror_trajectory`, `run.mirror_prob` 1). For each: the mean cross-entropy and
+(`batches.mirror_trajectory`, `run.mirror_prob` 1). For each: the mean cross-entropy and
 argmax accuracy over all answer tokens, and over the *side* tokens alone (the token that says
 left or right in a turn answer). A model that reads the side has side-token CE well under
 ln 2 = 0.693; one that holds both sides at even odds sits at ln 2. A model that treats the
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import run_tool, run_dirs, training
+from experiments import batches, run_dirs, run_tool, training
 from navid_jax import actions, data, llm, model
 from navid_jax.config import override
 
@@ -50,14 +50,14 @@ VIEWS = ('real', 'mirrored', 'frames', 'text', 'prev')
 
 def view_of(traj: dict, view: str, acfg) -> dict:
   """The stored trajectory as `view` shows it: 'real' as stored; 'mirrored' all of it
-  (`training.mirror_trajectory`); 'frames' only its frames flipped left-right; 'text' only its
+  (`batches.mirror_trajectory`); 'frames' only its frames flipped left-right; 'text' only its
   instruction's sides swapped; 'prev' only its executed primitives swapped, which the model
   sees as each frame's previous primitive (`model.prev_action`) (the labels kept in all three)."""
   if view == 'real':
     return traj
   if view == 'mirrored':
-    return training.mirror_trajectory(traj, acfg)
-  mir = training.mirror_trajectory(traj, acfg)
+    return batches.mirror_trajectory(traj, acfg)
+  mir = batches.mirror_trajectory(traj, acfg)
   out = dict(traj)
   if view == 'frames':
     out['frames'] = mir['frames']
@@ -117,7 +117,7 @@ def run(a: argparse.Namespace, log=print) -> dict:
   # mirroring is done here, for every row or none
   job = dataclasses.replace(job, model=ag.cfg, sim=scfg, run=dataclasses.replace(
       job.run, mirror_prob=0.0, reasoning_ratio=0.0, qa_ratio=0.0, progress_ratio=0.0))
-  answers = training.answer_table(ag.tok, ag.cfg.actions, job.run.decision_weight)
+  answers = batches.answer_table(ag.tok, ag.cfg.actions, job.run.decision_weight)
   side = side_tokens(ag)
   stats = _stats_fn(ag.cfg)
   res = dict(policy=policy.name, source=policy.source, rows=a.rows, side_tokens=side)
@@ -129,9 +129,9 @@ def run(a: argparse.Namespace, log=print) -> dict:
         traj = ds.trajectory(i)
         traj = view_of(traj, view, ag.cfg.actions)
         rng = np.random.default_rng([job.train.seed, i])  # the same branches in both views
-        ins, br = training.traj_branches(job, ag.tok, ag.tp, traj, rng, None, answers)
+        ins, br = batches.traj_branches(job, ag.tok, ag.tp, traj, rng, None, answers)
         rows.append((traj, ins, br))
-      batch, _ = training.rows_batch(job, ag.tp, rows)
+      batch, _ = batches.rows_batch(job, ag.tp, rows)
       ce, ok, tgt = map(np.asarray, stats(params, batch))
       real, sd = tgt >= 0, np.isin(tgt, side)
       ce_all.append(ce[real]), ok_all.append(ok[real]), ce_side.append(ce[sd]), ok_side.append(ok[sd])

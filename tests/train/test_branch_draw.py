@@ -7,7 +7,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from experiments import training
+from experiments import batches, training
 from navid_jax import actions, sequence
 
 _spec = importlib.util.spec_from_file_location('helpers', pathlib.Path(__file__).parents[1] / 'helpers.py')
@@ -37,12 +37,12 @@ def _setup(**run):
 
 def _coverage(draw, n=2000, max_branches=4):
   job, tok, tp = _setup(branch_draw=draw, max_branches=max_branches)
-  answers = training.answer_table(tok, job.model.actions)
+  answers = batches.answer_table(tok, job.model.actions)
   traj = _traj()
   qs = np.nonzero(traj['query'])[0]
   hits = np.zeros(len(qs))
   for s in range(n):
-    _, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(s), answers=answers)
+    _, br = batches.traj_branches(job, tok, tp, traj, np.random.default_rng(s), answers=answers)
     ts = [b[0] for b in br]
     assert len(ts) == max_branches and ts == sorted(ts) and len(set(ts)) == len(ts)
     hits += np.isin(qs, ts)
@@ -65,7 +65,7 @@ def test_window_draw_keeps_its_old_bias_against_the_ends():
 def test_short_trajectories_give_every_query():
   job, tok, tp = _setup(max_branches=24)
   traj = _traj(n_q=5)
-  _, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
+  _, br = batches.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
   assert [b[0] for b in br] == list(np.nonzero(traj['query'])[0])
 
 
@@ -73,7 +73,7 @@ def test_short_trajectories_give_every_query():
 def test_stop_weight_scales_the_stop_branch_in_the_loss(w):
   job, tok, tp = _setup(max_branches=24, stop_weight=w)
   traj = _traj(n_q=5)
-  _, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
+  _, br = batches.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
   assert [b[-1] for b in br] == [1.0] * 4 + [w]
   meta = sequence.pack_trajectory(tp, br)
   sums = [meta.loss_w[(meta.branch == q) & (meta.target >= 0)].sum() for q in range(len(br))]
@@ -85,19 +85,19 @@ def test_a_row_keeps_a_random_one_of_its_packs():
   likelier than another); without one, the first."""
   job, tok, tp = _setup(max_branches=24, pack_len=640)
   traj = _traj(n_q=12)
-  ins, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
+  ins, br = batches.traj_branches(job, tok, tp, traj, np.random.default_rng(0))
   from experiments import pipeline
   packs = pipeline.make_packs(br, tp, job.run.pack_len, job.run.max_branches, job.model.max_answer_len * 4)
   assert len(packs) >= 2
   first = lambda b: int(b.meta.frame[0][b.meta.branch[0] == 0].max())   # branch 0's frame
-  plain, _ = training.rows_batch(job, tp, [(traj, ins, br)], 24)
+  plain, _ = batches.rows_batch(job, tp, [(traj, ins, br)], 24)
   assert first(plain) == br[0][0]
-  kept = {first(training.rows_batch(job, tp, [(traj, ins, br)], 24, [np.random.default_rng(s)])[0])
+  kept = {first(batches.rows_batch(job, tp, [(traj, ins, br)], 24, [np.random.default_rng(s)])[0])
           for s in range(64)}
   assert len(kept) == len(packs), kept
   # the window draw keeps its first pack, as before the subset draw
   wjob, _, _ = _setup(max_branches=24, pack_len=640, branch_draw='window')
-  assert first(training.rows_batch(wjob, tp, [(traj, ins, br)], 24, [np.random.default_rng(1)])[0]) == br[0][0]
+  assert first(batches.rows_batch(wjob, tp, [(traj, ins, br)], 24, [np.random.default_rng(1)])[0]) == br[0][0]
 
 
 def test_bad_draw_or_weight_is_refused_by_name():

@@ -1,10 +1,10 @@
 """The action kinds and the mirrored world, host side: `experiments.kind_table`'s table and
-`experiments.training.mirror_trajectory` (the run-directory tests of both are in
+`experiments.batches.mirror_trajectory` (the run-directory tests of both are in
 test_pipeline_e2e.py, beside its trained runs)."""
 import numpy as np
 import pytest
 
-from experiments import training
+from experiments import batches
 from navid_jax import actions
 from navid_jax.config import ActionConfig
 
@@ -30,13 +30,13 @@ def test_mirrored_trajectory_swaps_sides_and_flips_frames():
               length=3, instruction='Turn left, then keep the sofa on your right.',
               qa=[('Is the lamp on your left?', 'yes, on the left')], clauses='turn left\nstop',
               instr_ids=np.array([1, 2]), instr_len=2, leg=np.array([0, 0, 1]))
-  m = training.mirror_trajectory(traj, acfg)
+  m = batches.mirror_trajectory(traj, acfg)
   np.testing.assert_array_equal(m['frames'], traj['frames'][:, :, ::-1])
   assert list(m['primitives']) == [3, 1, 2] and list(m['action']) == [8, -1, 6]
   assert m['instruction'] == 'Turn right, then keep the sofa on your left.'
   assert m['qa'] == [('Is the lamp on your right?', 'yes, on the right')] and m['clauses'] == 'turn right\nstop'  # the dataset's '\n'-joined form kept
   assert 'instr_ids' not in m and list(m['leg']) == [0, 0, 1] and m['length'] == 3
-  back = training.mirror_trajectory(m, acfg)
+  back = batches.mirror_trajectory(m, acfg)
   np.testing.assert_array_equal(back['frames'], traj['frames'])
   assert list(back['action']) == list(traj['action']) and back['instruction'] == traj['instruction']
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import dagger_loop, pipeline, training
+from experiments import batches, dagger_loop, pipeline, training
 from experiments import fork as fork_entry
 from experiments import train as train_entry
 from navid_jax import actions, data, model, sequence, tblog, train_state
@@ -106,7 +106,7 @@ def test_loss_falls_on_collected_data(runs):
   tp = sequence.Template.build(tok, job.model)
   ds = data.Dataset(os.path.join(a, 'data'))
   # frames padded as the runs pad them (frame_pad): the runs' compiled step serves this batch
-  batch, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0, training.frame_pad(job, ds))
+  batch, _ = batches.build_batch(job, tok, tp, ds, [0, 1], 0, batches.frame_pad(job, ds))
   state = train_state.init_train_state(jax.random.key(0), job.model, job.train)
   step = train_state.jit_train_step(job.model, job.train)   # the runs' step: compiled already
   losses = []
@@ -117,11 +117,11 @@ def test_loss_falls_on_collected_data(runs):
   # On a real collected trajectory, the packed loss (one sequence, every branch) equals the
   # mean of the per-sample losses (one sequence per branch), with the trained parameters.
   traj = ds.trajectory(0)
-  ins, br = training.traj_branches(job, tok, tp, traj, np.random.default_rng(0), step=0)
+  ins, br = batches.traj_branches(job, tok, tp, traj, np.random.default_rng(0), step=0)
   assert len(br) >= 2, br
   loss = jax.jit(lambda p, b: model.loss_fn(p, job.model, b)[0])
   def one(branches):
-    b, _ = training.rows_batch(job, tp, [(traj, ins, branches)], batch.frames.shape[1])
+    b, _ = batches.rows_batch(job, tp, [(traj, ins, branches)], batch.frames.shape[1])
     return float(loss(state.params, b))
   packed = one(br)
   per_sample = [one([b]) for b in br]
@@ -130,7 +130,7 @@ def test_loss_falls_on_collected_data(runs):
   # model.loss_targets below a row's target count: the batch builder refuses it, naming both
   tight = dataclasses.replace(job, model=dataclasses.replace(job.model, loss_targets=1))
   with pytest.raises(ValueError, match=r'model.loss_targets=1: a packed row has \d+ target tokens'):
-    training.rows_batch(tight, tp, [(traj, ins, br)], batch.frames.shape[1])
+    batches.rows_batch(tight, tp, [(traj, ins, br)], batch.frames.shape[1])
 
 
 def test_prev_action_batches_carry_the_executed_primitives(runs):
@@ -141,8 +141,8 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
   job = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True)))
   tok = train_state.load_tokenizer(a)
   ds = data.Dataset(os.path.join(a, 'data'))
-  batch, _ = training.build_batch(job, tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
-  plain, _ = training.build_batch(_job(a), tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
+  batch, _ = batches.build_batch(job, tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
+  plain, _ = batches.build_batch(_job(a), tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
   assert plain.prev is None and batch.prev.shape == (2, 16)
   for r in range(2):
     t = ds.trajectory(r)
@@ -164,7 +164,7 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
   drop = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True),
                                                   run=dict(OVR['run'], prev_dropout=0.5)))
   tp = sequence.Template.build(tok, drop.model)
-  got = [training.build_batch(drop, tok, tp, ds, [0, 1], 0, 16)[0].prev for _ in range(2)]
+  got = [batches.build_batch(drop, tok, tp, ds, [0, 1], 0, 16)[0].prev for _ in range(2)]
   np.testing.assert_array_equal(got[0], got[1])
   kept = got[0] != -1
   np.testing.assert_array_equal(got[0][kept], batch.prev[kept])
@@ -360,7 +360,7 @@ def test_cotrain_start_holds_back_reasoning_packs(runs):
   tp, ds = sequence.Template.build(tok, job.model), data.Dataset(os.path.join(a, 'data'))
 
   def answers(step):
-    b, _ = training.build_batch(job, tok, tp, ds, [0, 1], step)
+    b, _ = batches.build_batch(job, tok, tp, ds, [0, 1], step)
     tgt, br = np.asarray(b.meta.target), np.asarray(b.meta.branch)
     return [[tok.decode([int(x) for x in tgt[r][(tgt[r] >= 0) & (br[r] == k)]]) for k in np.unique(br[r][tgt[r] >= 0])]
             for r in range(tgt.shape[0])]
@@ -389,7 +389,7 @@ def test_progress_packs_answer_with_the_clause_of_the_current_leg(runs):
     clauses, leg = tr['clauses'].split('\n'), tr['leg']
     assert clauses == list(w.clauses[i]) and ' '.join(clauses) == tr['instruction']
     assert leg[0] == 0 and (np.diff(leg) >= 0).all() and leg[-1] == len(clauses) - 1
-  b, _ = training.build_batch(job, tok, tp, ds, [0, 1], 0)
+  b, _ = batches.build_batch(job, tok, tp, ds, [0, 1], 0)
   tgt, br, ids = np.asarray(b.meta.target), np.asarray(b.meta.branch), np.asarray(b.meta.ids)
   head = tok.encode(' ' + sequence.PROGRESS_PROMPT.split('{instruction}')[0])
   for r in (0, 1):
@@ -435,8 +435,8 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
   branches, keys = progress_eval.candidate_branches(tok, tp, traj, ins)
   jb = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=8))
   fn = progress_eval._score_fn(cfg)
-  many, _ = training.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
-  alone, _ = training.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
+  many, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
+  alone, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
   (s_many, n_many), (s_alone, n_alone) = (tuple(np.asarray(x) for x in fn(policy.params, r, 8)) for r in (many, alone))
   np.testing.assert_allclose(s_many[0, 2], s_alone[0, 0], rtol=1e-4, atol=1e-4)
   assert s_many[0, 4:].max() == 0 and (s_many[0, :4] < 0).all()
@@ -553,7 +553,7 @@ def test_decision_weight_scales_the_choice_tokens_only(runs):
   def batch(wd):
     job = training.make_job('tiny', str(a), **dict(OVR, run=dict(OVR['run'], decision_weight=wd)))
     tp = sequence.Template.build(tok, job.model)
-    return training.build_batch(job, tok, tp, ds, [0, 1], 3)[0].meta, job
+    return batches.build_batch(job, tok, tp, ds, [0, 1], 3)[0].meta, job
 
   plain, job = batch(1.0)
   heavy, _ = batch(4.0)
@@ -632,7 +632,7 @@ def test_mirror_prob_mirrors_the_rows_of_a_batch(runs):
   tok = train_state.load_tokenizer(b)
   tp = sequence.Template.build(tok, job0.model)
   ds = data.Dataset(os.path.join(b, 'data'), job0.model.actions)
-  (b0, _), (b1, _) = (training.build_batch(j, tok, tp, ds, [0, 1], step=3) for j in (job0, job1))
+  (b0, _), (b1, _) = (batches.build_batch(j, tok, tp, ds, [0, 1], step=3) for j in (job0, job1))
   np.testing.assert_array_equal(b1.frames, b0.frames[:, :, :, ::-1])
   for j in (0, 1):  # the Q-Former reads the mirrored instruction
     text = ds.trajectory(j)['instruction']
@@ -676,15 +676,15 @@ def test_frame_aux_weight_labels_the_query_frames_and_trains(runs, tmp_path):
   tp = sequence.Template.build(tok, job.model)
   ds = data.Dataset(os.path.join(b, 'data'), job.model.actions)
   for jb in (job, dataclasses.replace(job, run=dataclasses.replace(job.run, mirror_prob=1.0))):
-    bt, _ = training.build_batch(jb, tok, tp, ds, [0, 1], step=3)
+    bt, _ = batches.build_batch(jb, tok, tp, ds, [0, 1], step=3)
     for j in (0, 1):
       tr = ds.trajectory(j)
-      tr = training.mirror_trajectory(tr, job.model.actions) if jb.run.mirror_prob else tr
+      tr = batches.mirror_trajectory(tr, job.model.actions) if jb.run.mirror_prob else tr
       want = np.full(bt.frame_kind.shape[1], -1)
       q = np.nonzero(tr['query'])[0]
       want[q] = actions.kinds_of(tr['action'][q])
       np.testing.assert_array_equal(bt.frame_kind[j], want)
-  assert _job(b).model.frame_aux_weight == 0 and training.build_batch(_job(b), tok, tp, ds, [0], step=3)[0].frame_kind is None
+  assert _job(b).model.frame_aux_weight == 0 and batches.build_batch(_job(b), tok, tp, ds, [0], step=3)[0].frame_kind is None
   c = tmp_path / 'aux'
   _copy_run_inputs(b, c)
   ovr = dict(OVR, model=dict(frame_aux_weight=0.5), train=dict(OVR['train'], total_steps=2, eval_every=2))
