@@ -354,6 +354,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
   key = jax.random.key(args.seed)
   common = dict(preset=name, device=dev.device_kind, dtype=cfg.dtype, remat=cfg.remat, variant=variant)
   tcfg = train_state.get_train_config(name if name in train_state.TRAIN_PRESETS else 'tiny')
+  tcfg = override(tcfg, getattr(args, 'train_set', []))
   fresh = lambda: train_state.init_train_state(key, cfg, tcfg)
   try:
     state = fresh()
@@ -519,6 +520,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   ap.add_argument('--remat', action='store_true', help='rematerialise LLM blocks (cfg.remat)')
   ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
                   help='model config override, e.g. --set llm.depth=4 (repeatable)')
+  ap.add_argument('--train-set', action='append', default=[], metavar='FIELD=VALUE',
+                  help='train config override, e.g. --train-set flat_optimizer=true (repeatable)')
   ap.add_argument('--peak-n', type=int, default=8192 if on_gpu else 512, help='matmul size for the peak rate')
   ap.add_argument('--attention', default='',
                   help="packed attention variants, comma-separated: 'dense', 'blocked', 'blocked:BLOCK' "
@@ -544,6 +547,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   for p in [x for x in args.presets.split(',') if x]:
     if p not in PRESETS:
       ap.error(f'unknown preset {p!r}; expected one of {sorted(PRESETS)}')
+  try:
+    override(train_state.TRAIN_PRESETS['tiny'], args.train_set)
+  except (ValueError, TypeError) as e:
+    ap.error(f'--train-set: {e}')
   return args
 
 

@@ -61,6 +61,10 @@ class TrainConfig:
   save_every: int = 500
   keep: int = 2                  # newest checkpoints kept (the best one is kept besides)
   seed: int = 0
+  # The optimiser over two flat vectors (the decayed >= 2-D leaves, the rest) instead of leaf
+  # by leaf: the same update (test), a few large kernels instead of several per leaf (~650
+  # leaves in `base`). The optimiser state is laid out differently: a run keeps its choice.
+  flat_optimizer: bool = False
 
   def __post_init__(self):
     checks = [('lr', self.lr > 0, '> 0'), ('warmup_steps', self.warmup_steps >= 0, '>= 0'),
@@ -173,14 +177,56 @@ def _frozen_keys(tcfg: TrainConfig, params: dict) -> tuple[str, ...]:
   return () if tcfg.train_vision else tuple(k for k in ('vision',) if k in params)
 
 
+def _flat_split(tree: Any) -> tuple[jax.Array, jax.Array]:
+  """The leaves of `tree` as two flat vectors: those with ndim >= 2 (AdamW's decayed ones),
+  then the rest, each in leaf order. Leaves must share one dtype."""
+  leaves = jax.tree.leaves(tree)
+  dts = sorted({jnp.dtype(x.dtype).name for x in leaves})
+  if len(dts) > 1:
+    raise ValueError(f'flat_optimizer needs leaves of one dtype, got {dts}')
+  dt = jnp.dtype(dts[0]) if dts else jnp.float32
+  cat = lambda xs: jnp.concatenate([x.reshape(-1) for x in xs]) if xs else jnp.zeros((0,), dt)
+  return cat([x for x in leaves if x.ndim >= 2]), cat([x for x in leaves if x.ndim < 2])
+
+
+def _flat_merge(like: Any, flat: tuple[jax.Array, jax.Array]) -> Any:
+  """Inverse of `_flat_split`: the two vectors back into the structure and shapes of `like`."""
+  leaves, treedef = jax.tree.flatten(like)
+  at, out = [0, 0], []
+  for x in leaves:
+    g = 0 if x.ndim >= 2 else 1
+    out.append(flat[g][at[g]:at[g] + x.size].reshape(x.shape))
+    at[g] += x.size
+  return jax.tree.unflatten(treedef, out)
+
+
+def flat_groups(inner: optax.GradientTransformation) -> optax.GradientTransformation:
+  """`inner` applied to the pair (decayed leaves, other leaves) of `_flat_split` instead of the
+  tree: its mask, if any, is a pair of bools. Updates come back in the tree's layout."""
+  def init(params):
+    return inner.init(_flat_split(params))
+
+  def update(updates, state, params=None):
+    u, state = inner.update(_flat_split(updates), state, None if params is None else _flat_split(params))
+    return _flat_merge(updates, u), state
+
+  return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(tcfg: TrainConfig, params: dict, total_steps=None) -> optax.GradientTransformation:
   """Global-norm clipping then AdamW (decay on leaves with ndim >= 2 only); subtrees frozen
   by the config get zero updates and no optimiser state. Clipping sees trainable grads only.
-  total_steps: the schedule's end (default tcfg's; may be traced, see `lr_schedule`)."""
-  inner = optax.chain(
-      optax.clip_by_global_norm(tcfg.grad_clip) if tcfg.grad_clip > 0 else optax.identity(),
-      optax.adamw(lr_schedule(tcfg, total_steps), b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay,
-                  mask=lambda p: jax.tree.map(lambda x: x.ndim >= 2, p)))
+  total_steps: the schedule's end (default tcfg's; may be traced, see `lr_schedule`).
+  tcfg.flat_optimizer: the same, over two flat vectors (`flat_groups`)."""
+  def chain(mask):
+    return optax.chain(
+        optax.clip_by_global_norm(tcfg.grad_clip) if tcfg.grad_clip > 0 else optax.identity(),
+        optax.adamw(lr_schedule(tcfg, total_steps), b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay,
+                    mask=mask))
+  if tcfg.flat_optimizer:
+    inner = flat_groups(chain((True, False)))
+  else:
+    inner = chain(lambda p: jax.tree.map(lambda x: x.ndim >= 2, p))
   frozen = _frozen_keys(tcfg, params)
   if not frozen:
     return inner
@@ -264,6 +310,9 @@ def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding
   if mesh is None:
     f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
     return lambda state, batch: f(state, batch, model_cfg, key_cfg, None, total)
+  if tcfg.flat_optimizer:
+    raise ValueError('TrainConfig.flat_optimizer=True runs on one device only (its flat state has '
+                     'no sharding rule); set it False to train on a mesh')
   step = _sharded_step(model_cfg, key_cfg, mesh, rules)
   return lambda state, batch: step(state, batch, total)
 

@@ -46,6 +46,9 @@ def test_query_steps_and_bad_values():
     bench_train.parse_args(['--presets', 'nope'])
   with pytest.raises(SystemExit):
     bench_train.parse_args(['--batch', '0'])
+  assert bench_train.parse_args(['--train-set', 'flat_optimizer=true']).train_set == ['flat_optimizer=true']
+  with pytest.raises(SystemExit):
+    bench_train.parse_args(['--train-set', 'flat_optimiser=true'])
 
 
 def test_batches():

@@ -86,6 +86,41 @@ def test_optimizer_decay_mask_freeze_and_clip():
     ts.TrainConfig(warmup_steps=20, total_steps=10)
 
 
+def test_flat_optimizer_same_updates_as_leaf_by_leaf():
+  """flat_optimizer (two flat vectors) gives the leaf-by-leaf optimiser's updates over several
+  steps: decay on >= 2-D leaves only, a frozen subtree, clipping that triggers; its state holds
+  two vectors per moment; a mesh is refused."""
+  rng = np.random.default_rng(0)
+  params = {'vision': {'w': jnp.asarray(rng.normal(size=(3, 3)), jnp.float32)},
+            'llm': {'w': jnp.asarray(rng.normal(size=(4, 2)), jnp.float32),
+                    'norm': jnp.asarray(rng.normal(size=(2,)), jnp.float32),
+                    'layers': {'k': jnp.asarray(rng.normal(size=(2, 3, 2)), jnp.float32),
+                               'b': jnp.asarray(rng.normal(size=(5,)), jnp.float32)}}}
+  for frozen in (False, True):
+    c = ts.TrainConfig(lr=0.1, warmup_steps=1, total_steps=10, weight_decay=0.3, grad_clip=0.5,
+                       train_vision=not frozen)
+    out = {}
+    for flat in (False, True):
+      cf = dataclasses.replace(c, flat_optimizer=flat)
+      tx = ts.make_optimizer(cf, params)
+      p, st = params, tx.init(params)
+      for k in range(4):
+        g = jax.tree.map(lambda x, k=k: jnp.sin(x * (k + 1)) * (3.0 if k == 0 else 0.1), p)
+        upd, st = jax.jit(tx.update)(g, st, p)
+        p = jax.tree.map(lambda a, u: a + u, p, upd)
+      out[flat] = p, st
+    for a, b in zip(jax.tree.leaves(out[False][0]), jax.tree.leaves(out[True][0])):
+      np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+    if frozen:
+      np.testing.assert_array_equal(out[True][0]['vision']['w'], params['vision']['w'])
+    moments = [x for x in jax.tree.leaves(out[True][1]) if x.ndim == 1 and x.size > 1]
+    n_dec = 8 + 12 + (0 if frozen else 9)
+    assert sorted({x.size for x in moments}) == [7, n_dec], [x.shape for x in moments]
+  with pytest.raises(ValueError, match='flat_optimizer=True runs on one device only'):
+    ts.jit_train_step(MCFG, dataclasses.replace(TCFG, flat_optimizer=True), mesh=jax.sharding.Mesh(
+        np.array(jax.devices()[:1]), ('data',)))
+
+
 def test_config_json_round_trip():
   for cfg, cls in [(get_config('navid_7b'), NaVidConfig), (TCFG, ts.TrainConfig)]:
     assert ts.config_from_dict(cls, ts.config_to_dict(cfg)) == cfg
