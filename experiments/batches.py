@@ -4,7 +4,8 @@ A stored trajectory becomes one pack of branches (`traj_branches`: action branch
 an instruction-reasoning, scene-QA or progress pack), optionally mirrored
 (`mirror_trajectory`); a batch row is one pack of its branches with its frames, previous
 primitives and frame-head labels (`rows_batch`). `experiments.training.run` calls
-`build_batch` every step; DAgger and the benchmarks build rows the same way.
+`build_batch` every step (DAgger's training rounds too); the analysis tools (`row_loss`,
+`branch_stats`, `progress_eval`) build their rows with these functions.
 """
 from __future__ import annotations
 
