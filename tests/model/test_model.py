@@ -168,12 +168,15 @@ def test_loss_on_gathered_targets_equals_the_full_head():
   assert float(m['token_acc']) == float(m0['token_acc']) and int(m['targets_over']) == 0
   for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g0)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
-  lf = jax.jit(model.loss_fn, static_argnums=1)
-  small = dataclasses.replace(cfg0, loss_targets=int(counts.max()) - 1)
-  l, m = lf(p, small, batch)
+  # One target more in the longer row (same shapes, so the same compiled step): NaN, by name.
+  tgt = np.array(batch.meta.target)
+  r = int(np.argmax(counts))
+  tgt[r, int(np.nonzero(tgt[r] < 0)[0][0])] = 0
+  over = batch._replace(meta=batch.meta._replace(target=tgt))
+  (l, m), _ = f(p, cfg, over)
   assert np.isnan(float(l)) and int(m['targets_over']) == 1
-  with pytest.raises(ValueError, match=f'loss_targets={int(counts.max()) - 1}: a packed row has {int(counts.max())}'):
-    model.check_loss_targets(small, batch.meta)
+  with pytest.raises(ValueError, match=f'loss_targets={int(counts.max())}: a packed row has {int(counts.max()) + 1}'):
+    model.check_loss_targets(cfg, over.meta)
   with pytest.raises(ValueError, match='loss_targets=-1'):
     get_config('tiny', loss_targets=-1)
 
