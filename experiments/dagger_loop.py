@@ -67,6 +67,7 @@ def beta_of(dc: DaggerConfig, r: int) -> float:
 
 def collect_round(job: training.Job, dc: DaggerConfig, r: int, ds: data.Dataset, log=print) -> int:
   """Roll out the latest checkpoint's agent on round r's episodes; returns samples added."""
+  train_state.check_resume_layout(job.run_dir, job.train)
   restored = train_state.restore_latest(job.run_dir, train_state.abstract_train_state(job.model, job.train))
   if restored is None:
     raise FileNotFoundError(f'no checkpoint in {job.run_dir!r}: train first (python -m experiments.train '

@@ -168,6 +168,7 @@ def run(job: Job, log=print) -> dict:
   log(f'seq2seq-rgb: {len(eligible)} oracle trajectories from {ds.root} (padded to {t_pad} steps), '
       f'inflection weight {coef:.2f}')
   w_eval = pipeline.worlds(rc.eval_split, list(range(rc.eval_episodes)), job.sim, rc.seed)
+  train_state.check_resume_layout(job.run_dir, tcfg)
   restored = train_state.restore_latest(job.run_dir, s2s.abstract_train_state(cfg, tcfg))
   if restored is None:
     state, pos = s2s.init_train_state(jax.random.key(tcfg.seed), cfg, tcfg), None

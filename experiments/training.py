@@ -390,6 +390,7 @@ def run(job: Job, log=print, started: float | None = None) -> dict:
     template = train_state.abstract_sharded_train_state(cfg, tcfg, mesh)
   else:
     template = train_state.abstract_train_state(cfg, tcfg)
+  train_state.check_resume_layout(job.run_dir, tcfg)
   restored = train_state.restore_latest(job.run_dir, template)
   if restored is None:
     init = train_state.init_train_state if mesh is None else (

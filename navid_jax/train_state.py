@@ -521,6 +521,27 @@ def raise_if_non_finite(metrics: dict, step: int) -> None:
                              f'{float(metrics["grad_norm"])} at step {step}{why}; the state was not updated')
 
 
+# TrainConfig fields that set the optimiser state's layout: a run resumes only with the ones
+# its checkpoints were saved with.
+STATE_LAYOUT_FIELDS = ('flat_optimizer', 'train_vision')
+
+
+def check_resume_layout(run_dir: str | os.PathLike, tcfg: TrainConfig) -> None:
+  """Raise ValueError naming the fields where `tcfg` differs from the train config of the
+  newest checkpoint in `run_dir` in a field of STATE_LAYOUT_FIELDS; nothing for a fresh run."""
+  mgr = _reader(run_dir)
+  if mgr is None or mgr.latest_step() is None:
+    return
+  saved = config_from_dict(TrainConfig, _json_item(run_dir, 'config', None)['train'])
+  diff = [f for f in STATE_LAYOUT_FIELDS if getattr(saved, f) != getattr(tcfg, f)]
+  if diff:
+    was = ', '.join(f'train.{f}={getattr(saved, f)}' for f in diff)
+    now = ', '.join(f'train.{f}={getattr(tcfg, f)}' for f in diff)
+    raise ValueError(f'{os.fspath(run_dir)!s}: its checkpoints were saved with {was}, this run asks for '
+                     f'{now}; these set the optimiser state\'s layout: resume with the saved values '
+                     f'or train in a new run directory')
+
+
 def load_run_config(run_dir: str | os.PathLike, step: int | None = None
                     ) -> tuple[NaVidConfig, TrainConfig]:
   """(model config, train config) saved with `step` (default: newest)."""

@@ -212,6 +212,12 @@ def test_save_restore_resume_identical(pool, tmp_path):
   np_state, _ = ts.restore(run, 3, ts.abstract_train_state(MCFG, TCFG))
   assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(np_state))
   assert ts.restore_latest(tmp_path / 'nothing', template) is None
+  # a resume that would lay the optimiser state out otherwise is refused by name
+  ts.check_resume_layout(run, TCFG)
+  ts.check_resume_layout(tmp_path / 'nothing', dataclasses.replace(TCFG, flat_optimizer=True))
+  with pytest.raises(ValueError, match=r'saved with train\.flat_optimizer=False, this run asks for '
+                                       r'train\.flat_optimizer=True'):
+    ts.check_resume_layout(run, dataclasses.replace(TCFG, flat_optimizer=True))
 
 
 def test_best_checkpoint_kept_beside_latest(tmp_path):
