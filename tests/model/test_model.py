@@ -94,10 +94,13 @@ def test_frame_head_loss_adds_the_weighted_frame_cross_entropy():
   kinds = np.full((1, f), -1, np.int32)
   kinds[0, [0, 3, 6, 9]] = [1, 2, 3, 0]
   batch = model.Batch(meta, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev), jnp.asarray(kinds))
-  loss, m = model.loss_fn(p, cfg, batch)
+  # Jitted (one compile each) rather than op by op: eager, this test took 67 s on 2 cores.
+  loss_fn = jax.jit(model.loss_fn, static_argnums=1)
+  encode = jax.jit(lambda q, pr: model.encode_episode(q, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk),
+                                                      pr, with_grid=True))
+  loss, m = loss_fn(p, cfg, batch)
   # by hand: the grid tokens of each frame, the head, the CE at the four labelled frames
-  _, _, grid = model.encode_episode(p, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev),
-                                    with_grid=True)
+  _, _, grid = encode(p, jnp.asarray(prev))
   x = np.asarray(grid, np.float64).reshape(f, -1)
   lg = x @ np.asarray(p['frame_head']['kernel'], np.float64) + np.asarray(p['frame_head']['bias'])
   lp = lg - np.log(np.exp(lg - lg.max(-1, keepdims=True)).sum(-1, keepdims=True)) - lg.max(-1, keepdims=True)
@@ -106,20 +109,17 @@ def test_frame_head_loss_adds_the_weighted_frame_cross_entropy():
   np.testing.assert_allclose(float(loss), float(m['answer_loss']) + 0.5 * ce, rtol=1e-5)
   assert 0 <= float(m['frame_acc']) <= 1
   # the grid tokens do not see the previous primitive
-  _, _, grid2 = model.encode_episode(p, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk),
-                                     jnp.zeros_like(jnp.asarray(prev)), with_grid=True)
+  _, _, grid2 = encode(p, jnp.zeros_like(jnp.asarray(prev)))
   np.testing.assert_array_equal(np.asarray(grid), np.asarray(grid2))
   # the frame term alone reaches the vision tower
   def frame_term(q):
-    gr = model.encode_episode(q, cfg, jnp.asarray(pix), jnp.asarray(ids), jnp.asarray(msk), jnp.asarray(prev),
-                              with_grid=True)[2]
-    return model.frame_logits(q, cfg, gr)[0, 3, 2]
-  g = jax.grad(frame_term)(p)
+    return model.frame_logits(q, cfg, encode(q, jnp.asarray(prev))[2])[0, 3, 2]
+  g = jax.jit(jax.grad(frame_term))(p)
   assert max(float(jnp.abs(v).max()) for v in jax.tree.leaves(g['vision'])) > 0
   assert float(jnp.abs(g['prev_action']['embedding']).max()) == 0  # the head does not read it
   with pytest.raises(ValueError, match='needs frame_kind'):
     model.loss_fn(p, cfg, batch._replace(frame_kind=None))
-  loss0, m0 = model.loss_fn(p0, cfg0, batch)
+  loss0, m0 = loss_fn(p0, cfg0, batch)
   assert 'frame_loss' not in m0 and float(loss0) == float(m0['loss'])
 
 
