@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import actions, llm, model, profiling
+from navid_jax import actions, llm, profiling
 from navid_jax import agent as agent_lib
 from navid_jax.bench_navid import (BENCH_INSTRUCTION, bench_tokenizer, frame_encoders, instruction_arrays,
                                    param_bytes, random_frames, random_navid_params)
@@ -111,12 +111,10 @@ class _Bench:
   """One preset's model, tokenizer and agents, with donated act() calls."""
 
   def __init__(self, cfg: NaVidConfig, param_dtype: str, max_steps: int, seed: int = 0,
-               suffix_instruction_len: int = 0, vision_layers: str = 'stacked'):
+               suffix_instruction_len: int = 0):
     self.cfg = cfg
     self.key = jax.random.key(seed)
     self.params = random_navid_params(cfg, self.key, param_dtype)
-    if vision_layers == 'split':  # model.inference_params: per-block vision buffers
-      self.params = model.inference_params(self.params)
     self.tok = bench_tokenizer(cfg.llm.vocab_size)
     self.ins = self.tok.encode_instruction(BENCH_INSTRUCTION, cfg.max_instruction_len)
     if suffix_instruction_len < 0:  # fit the benchmark instruction, rounded up to 16 tokens
@@ -201,12 +199,11 @@ def get_bench(args, cfg: NaVidConfig, param_dtype: str | None) -> _Bench:
   pdt = param_dtype or ('float32' if cfg.dtype == 'float32' else cfg.dtype)
   max_steps = max(max(args.hist or [1]), args.scan_steps) + 16
   sil = getattr(args, 'suffix_instruction_len', 0)
-  vl = getattr(args, 'vision_layers', 'stacked')
-  k = (cfg, pdt, max_steps, sil, vl)
+  k = (cfg, pdt, max_steps, sil)
   if k not in _BENCHES:
     _BENCHES.clear()  # one model on the device at a time
     gc.collect()
-    _BENCHES[k] = _Bench(cfg, pdt, max_steps, suffix_instruction_len=sil, vision_layers=vl)
+    _BENCHES[k] = _Bench(cfg, pdt, max_steps, suffix_instruction_len=sil)
   return _BENCHES[k]
 
 
@@ -470,9 +467,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   help="the agent's query-suffix room for instruction tokens (AgentConfig."
                        "suffix_instruction_len): 0 = the model's max_instruction_len, -1 = the "
                        'benchmark instruction rounded up to 16')
-  ap.add_argument('--vision-layers', default='stacked', choices=['stacked', 'split'],
-                  help="the vision tower's block parameters: stacked (as trained and as the agent "
-                       'runs by default) or split per block (model.inference_params)')
   ap.add_argument('--parts', action='store_true',
                   help='also time the vision tower and the whole frame encoder alone (B = 1)')
   ap.add_argument('--profile', action='store_true',

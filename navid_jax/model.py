@@ -63,14 +63,6 @@ PREV_ROWS = 5  # none (an episode's first frame), then primitives 0..3 (stop, fo
 FRAME_KINDS = 4  # the frame head's classes: action kinds stop, forward, left, right (actions.STOP..RIGHT)
 
 
-def inference_params(params: Params) -> Params:
-  """The same parameters with the vision tower's blocks split into per-block buffers
-  (`vision.split_layers`: no weight copy out of the stack on each frame; less device time,
-  the same wall time at batch 1 on an H200, see there). Every function here and the agent's
-  act() take either layout; training, checkpoints and `weights` keep the stacked one."""
-  return {**params, 'vision': vision.split_layers(params['vision'])}
-
-
 def prev_primitives(prims_BF: Any) -> np.ndarray:
   """Primitives executed per step [B,F] (step k: from frame k to frame k + 1) -> the
   primitive that led to each frame [B,F], -1 at frame 0 (`encode_frames`' prev)."""

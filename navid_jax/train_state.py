@@ -310,9 +310,6 @@ def jit_train_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding
   if mesh is None:
     f = jax.jit(train_step, static_argnums=(2, 3), donate_argnums=(0,))
     return lambda state, batch: f(state, batch, model_cfg, key_cfg, None, total)
-  if tcfg.flat_optimizer:
-    raise ValueError('TrainConfig.flat_optimizer=True runs on one device only (its flat state has '
-                     'no sharding rule); set it False to train on a mesh')
   step = _sharded_step(model_cfg, key_cfg, mesh, rules)
   return lambda state, batch: step(state, batch, total)
 
@@ -336,10 +333,18 @@ def _sharded_step(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.
 
 # ------------------------------------------------------------- sharded state (a mesh)
 
+def _check_shardable(tcfg: TrainConfig) -> None:
+  """Every sharded state goes through here: the flat optimiser's state has no sharding rule."""
+  if tcfg.flat_optimizer:
+    raise ValueError('TrainConfig.flat_optimizer=True runs on one device only (its flat state has '
+                     'no sharding rule); set it False to train on a mesh')
+
+
 def state_shardings(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh,
                     rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
   """NamedShardings of every TrainState leaf by the parameter rules (optimiser moments
   follow their parameter's name, so they shard alike)."""
+  _check_shardable(tcfg)
   return sharding.tree_shardings(abstract_train_state(model_cfg, tcfg), mesh, rules)
 
 
@@ -348,6 +353,7 @@ def init_train_state_sharded(key: jax.Array, model_cfg: NaVidConfig, tcfg: Train
                              rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
   """`init_train_state` created directly sharded on `mesh` (jit with out_shardings from
   eval_shape): no device ever holds the whole state. Same values as the unsharded init."""
+  _check_shardable(tcfg)
   return sharding.sharded_init(lambda k: _init_train_state(k, model_cfg, tcfg), mesh, key, rules=rules)
 
 
@@ -355,6 +361,7 @@ def abstract_sharded_train_state(model_cfg: NaVidConfig, tcfg: TrainConfig, mesh
                                  rules: sharding.ShardingRules = sharding.ShardingRules()) -> TrainState:
   """ShapeDtypeStructs with the rules' shardings on `mesh`: the template that `restore`
   fills sharded, onto any mesh (whatever mesh the checkpoint was saved from)."""
+  _check_shardable(tcfg)
   return sharding.abstract_with_shardings(abstract_train_state(model_cfg, tcfg), mesh, rules)
 
 

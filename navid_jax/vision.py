@@ -183,54 +183,9 @@ def init_vision(key: jax.Array, cfg: VisionConfig) -> Params:
   return VisionTransformer(cfg).init(key, pixels)['params']
 
 
-def split_layers(params: Params) -> Params:
-  """The tower's parameters with the stacked block parameters (`layers`, leaves [L,...])
-  split into a tuple of `depth` per-block trees, each leaf its own buffer (a copy).
-
-  `tokens` and `encode` take either form and compute the same thing. In the compiled loop
-  over stacked blocks each block's weights are sliced out of the stack, and where they are
-  already in the compute dtype (no cast to fuse the slice into) that slice is a copy of
-  every weight on every call: on an H200 (thirty-sixth session, `navid_7b` bf16, one frame)
-  156 memcpy, and the ViT-g's device busy time is 5.0 ms stacked against 3.2 ms split. The
-  wall time of one frame did not change (6.2-7.7 ms either way: at batch 1 the step waits
-  on something other than device work), so the agent keeps the stacked layout by default;
-  this is for device-bound use (large batches, not yet measured). Training keeps the stack
-  (one compiled block, and the layout that checkpoints and `weights` use)."""
-  layers = params['layers']
-  if isinstance(layers, (tuple, list)):
-    return params
-  depth = jax.tree.leaves(layers)[0].shape[0]
-  return {**params, 'layers': tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(depth))}
-
-
-def _tokens_split(params: Params, cfg: VisionConfig, pixels_BHW3: jax.Array, dtype: Dtype,
-                  final_norm: bool) -> jax.Array:
-  """`VisionTransformer` over per-block parameters (`split_layers`): the same blocks, one
-  Python-level call each."""
-  if len(params['layers']) != cfg.depth:
-    raise ValueError(f'split vision parameters have {len(params["layers"])} blocks, '
-                     f'expected vision.depth={cfg.depth}')
-  x_BTD = _Embeddings(cfg, dtype).apply({'params': params['embeddings']}, pixels_BHW3)
-  t = x_BTD.shape[1]
-  pad = pad_tokens_once(cfg, dtype)
-  if pad:
-    x_BTD = jnp.pad(x_BTD, ((0, 0), (0, 1), (0, 0)))
-  block = _Block(cfg, dtype, t if pad else None)
-  for layer in params['layers']:
-    x_BTD, _ = block.apply({'params': layer}, x_BTD)
-  if pad:
-    x_BTD = x_BTD[:, :t]
-  if not final_norm:
-    return x_BTD
-  return LayerNorm(cfg.norm_eps, dtype).apply({'params': params['post_layernorm']}, x_BTD)
-
-
 def tokens(params: Params, cfg: VisionConfig, pixels_BHW3: jax.Array, dtype: Dtype = jnp.float32,
            final_norm: bool = True) -> jax.Array:
-  """Already-normalised pixels [B,S,S,3] -> all tokens [B,1+P,D] (class token first).
-  params: stacked (`init_vision`) or split per block (`split_layers`)."""
-  if isinstance(params.get('layers'), (tuple, list)):
-    return _tokens_split(params, cfg, pixels_BHW3, jnp.dtype(dtype), final_norm)
+  """Already-normalised pixels [B,S,S,3] -> all tokens [B,1+P,D] (class token first)."""
   return VisionTransformer(cfg, jnp.dtype(dtype)).apply({'params': params}, pixels_BHW3, final_norm)
 
 

@@ -71,17 +71,6 @@ def test_agent_logits_equal_from_scratch_forward(setup, batched):
   assert checked >= 8 and any(infos[t].queried.any() for t in range(ag.C + 1, F))  # after the wrap
 
 
-def test_split_vision_layers_give_the_same_steps(setup, batched):
-  """model.inference_params (the vision blocks in per-block buffers) changes no logit or action."""
-  tok, cfg, params, ag, instr, frames, forced = setup
-  _, infos, prims = batched
-  _, infos2, prims2 = _run(ag, model.inference_params(params), instr, frames, forced, [0, 1, 2])
-  np.testing.assert_array_equal(prims2, prims)
-  for a, b in zip(infos, infos2):
-    np.testing.assert_array_equal(b.queried, a.queried)
-    np.testing.assert_allclose(b.logits, a.logits, atol=2e-5 * max(1.0, np.abs(a.logits).max()))
-
-
 def test_prev_action_input_equals_from_scratch_forward(setup):
   """model.prev_action: the agent adds the embedding of the primitive it executed before
   each frame; its logits equal the from-scratch forward whose frames get

@@ -160,28 +160,6 @@ def test_scan_unroll_same_params_and_features(ref):
     VisionConfig(scan_unroll=0)
 
 
-def test_split_layers_same_features(ref, monkeypatch):
-  """Per-block buffers (`split_layers`, the agent's layout) give the stacked tower's features,
-  final norm or not, jitted, also on the pad-once layout; a wrong block count is refused."""
-  img, want_BTD, sd = ref
-  params = weights.params_from_hf_vision(sd, CFG)
-  split = vision.split_layers(params)
-  assert isinstance(split['layers'], tuple) and len(split['layers']) == CFG.depth
-  assert vision.split_layers(split) is split
-  np.testing.assert_array_equal(np.asarray(split['layers'][1]['mlp']['fc1']['kernel']),
-                                np.asarray(params['layers']['mlp']['fc1']['kernel'][1]))
-  for final_norm in (True, False):
-    want = np.asarray(vision.encode(params, CFG, img, final_norm=final_norm))
-    got = np.asarray(jax.jit(lambda p, x: vision.encode(p, CFG, x, final_norm=final_norm))(split, img))
-    np.testing.assert_allclose(got, want, atol=1e-5)
-  monkeypatch.setattr(vision, 'pad_tokens_once', lambda cfg, dtype: True)
-  got = np.asarray(vision.tokens(split, CFG, jnp.asarray(numpy_normalise(img))))
-  np.testing.assert_allclose(got, want_BTD, atol=1e-4 * np.abs(want_BTD).max())
-  short = dict(split, layers=split['layers'][:2])
-  with pytest.raises(ValueError, match='2 blocks, expected vision.depth=3'):
-    vision.encode(short, CFG, img)
-
-
 def test_conv_stem_matches_torch_reference():
   """stem='conv': log2(patch) 3x3 stride-2 convs ('SAME': one pixel of zero padding after,
   none before) with exact GELU, a linear map to width, then class token and positions;

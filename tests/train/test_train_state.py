@@ -116,9 +116,11 @@ def test_flat_optimizer_same_updates_as_leaf_by_leaf():
     moments = [x for x in jax.tree.leaves(out[True][1]) if x.ndim == 1 and x.size > 1]
     n_dec = 8 + 12 + (0 if frozen else 9)
     assert sorted({x.size for x in moments}) == [7, n_dec], [x.shape for x in moments]
-  with pytest.raises(ValueError, match='flat_optimizer=True runs on one device only'):
-    ts.jit_train_step(MCFG, dataclasses.replace(TCFG, flat_optimizer=True), mesh=jax.sharding.Mesh(
-        np.array(jax.devices()[:1]), ('data',)))
+  flat, mesh = dataclasses.replace(TCFG, flat_optimizer=True), jax.sharding.Mesh(np.array(jax.devices()[:1]), ('data',))
+  for on_mesh in (lambda: ts.jit_train_step(MCFG, flat, mesh=mesh),
+                  lambda: ts.abstract_sharded_train_state(MCFG, flat, mesh)):
+    with pytest.raises(ValueError, match='flat_optimizer=True runs on one device only'):
+      on_mesh()
 
 
 def test_config_json_round_trip():
