@@ -14,7 +14,7 @@ RECIPE="run.train_episodes=$EPISODES train.total_steps=$STEPS train.warmup_steps
 last_step() {  # the newest checkpoint's step of run dir $1, 0 if none
   ls "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 | grep . || echo 0
 }
-RUNS="h1k:1024 h8k:8192"
+RUNS=${RUNS:-"h1k:1024 h8k:8192"}  # name:pool pairs; RUNS="h8k:8192" trains one alone (faster per run)
 todo=0
 for r in $RUNS; do [ "$(last_step runs/${r%%:*})" -ge $STEPS ] || todo=1; done
 if [ $todo = 1 ]; then
@@ -29,7 +29,8 @@ if [ $todo = 1 ]; then
     name=${r%%:*}; cp runs/$name/log.jsonl "$OUT/log_$name.jsonl" 2>/dev/null
     tail -2 "$OUT/train_$name.log"; echo "$name at step $(last_step runs/$name)"
   done
-  (cd runs && tar -czf "$OUT/houses.tgz" --exclude=data h1k h8k) && ls -la "$OUT/houses.tgz" || rm -f "$OUT/houses.tgz"
+  names=(); for r in $RUNS; do names+=("${r%%:*}"); done
+  (cd runs && tar -czf "$OUT/houses.tgz" --exclude=data "${names[@]}") && ls -la "$OUT/houses.tgz" || rm -f "$OUT/houses.tgz"
 else
   for r in $RUNS; do
     name=${r%%:*}
