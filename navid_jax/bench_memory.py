@@ -7,7 +7,7 @@ Per device, on a mesh data=N/fsdp, fsdp (default fsdp=N: every device holds 1/N)
   params       fp32 TrainState params under the sharding rules (`navid_jax.sharding`)
   grads        fp32 gradients of the trainable leaves, sharded like their params
                (train_vision=False: the ViT gets none)
-  opt_state    the optax state of `train_state.make_optimizer` (AdamW mu, nu), sharded alike
+  opt_state    the optax state of `optim.make_optimizer` (AdamW mu, nu), sharded alike
   activations  residuals the backward pass keeps, with the preset's remat, for the
                device's share of the batch (batch / N rows): the outputs of the jaxpr of
                `jax.vjp(loss)` that are not inputs (params, batch), each counted once
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import data, model, sequence, sharding, train_state
+from navid_jax import data, model, optim, sequence, sharding, train_state
 from navid_jax.config import NaVidConfig, get_config, override
 
 GIB = 2 ** 30
@@ -55,7 +55,7 @@ def residuals(cfg: NaVidConfig, tcfg: train_state.TrainConfig, batch: model.Batc
   """Avals of the residuals `jax.vjp` of the loss keeps for the backward pass (w.r.t. the
   trainable parameters; frozen ones behind stop_gradient), inputs excluded, each once."""
   params = model.abstract_params(cfg)
-  frozen = train_state._frozen_keys(tcfg, params)
+  frozen = optim.frozen_keys(tcfg, params)
   train = {k: v for k, v in params.items() if k not in frozen}
   fixed = {k: v for k, v in params.items() if k in frozen}
 
@@ -97,7 +97,7 @@ def plan(cfg: NaVidConfig, tcfg: train_state.TrainConfig, devices: int, batch: i
   state = train_state.abstract_train_state(cfg, tcfg)
   fsdp = sizes['fsdp']
   specs = sharding.tree_specs(state, fsdp, rules)
-  frozen = train_state._frozen_keys(tcfg, state.params)
+  frozen = optim.frozen_keys(tcfg, state.params)
   trainable = {k: v for k, v in state.params.items() if k not in frozen}
   out = dict(devices=devices, mesh=sizes, batch=batch, local_batch=batch // devices, seq_len=seq_len,
              frames=frames, params_count=model.num_params(state.params),

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navid_jax import train_state
+from navid_jax import optim, train_state
 
 NUM_ACTIONS = 4
 Params = dict[str, Any]
@@ -258,13 +258,13 @@ class Seq2SeqAgent:
     return State(h, prim + 1, state.instr), prim, logits
 
 
-# ---- training state (train_state's optimiser, TrainState and checkpoints) ------------------
+# ---- training state (optim's AdamW, train_state's TrainState and checkpoints) -------------
 
 RUN_FILE = 'seq2seq.json'   # marks a seq2seq-rgb run directory: configs and data provenance
 
 
 def init_train_state(key: jax.Array, cfg: Seq2SeqConfig, tcfg: train_state.TrainConfig) -> train_state.TrainState:
-  """Fresh `train_state.TrainState` at step 0 (params from `key`, AdamW of `make_optimizer`)."""
+  """Fresh `train_state.TrainState` at step 0 (params from `key`, AdamW of `optim.make_optimizer`)."""
   return _init_train_state(key, cfg, tcfg)
 
 
@@ -272,7 +272,7 @@ def init_train_state(key: jax.Array, cfg: Seq2SeqConfig, tcfg: train_state.Train
 def _init_train_state(key, cfg, tcfg):
   kp, kr = jax.random.split(key)
   params = init_params(kp, cfg)
-  opt = train_state.make_optimizer(tcfg, params).init(params)
+  opt = optim.make_optimizer(tcfg, params).init(params)
   return train_state.TrainState(jnp.zeros((), jnp.int32), params, opt, jax.random.key_data(kr))
 
 

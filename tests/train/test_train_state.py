@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navid_jax import actions, model, sequence
+from navid_jax import actions, model, optim, sequence
 from navid_jax import train_state as ts
 from navid_jax.config import NaVidConfig, get_config
 from navid_jax.data import Dataset
@@ -62,7 +62,7 @@ def fresh_state():
 
 def test_schedule_values():
   c = ts.TrainConfig(lr=1.0, warmup_steps=10, total_steps=110, end_lr_frac=0.1)
-  s = ts.lr_schedule(c)
+  s = optim.lr_schedule(c)
   np.testing.assert_allclose([s(0), s(5), s(10), s(60), s(110), s(500)],
                              [0.0, 0.5, 1.0, 0.1 + 0.9 * 0.5, 0.1, 0.1], atol=1e-6)
 
@@ -71,13 +71,13 @@ def test_optimizer_decay_mask_freeze_and_clip():
   params = {'vision': {'w': jnp.ones((3, 3))}, 'llm': {'w': jnp.ones((2, 2)), 'norm': jnp.ones(2)}}
   grads = jax.tree.map(jnp.zeros_like, params)
   c = ts.TrainConfig(lr=1.0, warmup_steps=0, total_steps=10, end_lr_frac=1.0, weight_decay=0.5)
-  upd, _ = ts.make_optimizer(c, params).update(grads, ts.make_optimizer(c, params).init(params), params)
+  upd, _ = optim.make_optimizer(c, params).update(grads, optim.make_optimizer(c, params).init(params), params)
   # zero grads: only decoupled weight decay moves >= 2-D leaves; 1-D leaves untouched
   np.testing.assert_allclose(upd['llm']['w'], -0.5 * np.ones((2, 2)))
   np.testing.assert_allclose(upd['llm']['norm'], 0.0)
   np.testing.assert_allclose(upd['vision']['w'], -0.5 * np.ones((3, 3)))
   frozen = dataclasses.replace(c, train_vision=False)
-  tx = ts.make_optimizer(frozen, params)
+  tx = optim.make_optimizer(frozen, params)
   upd, _ = tx.update(jax.tree.map(lambda x: 1e3 * jnp.ones_like(x), params), tx.init(params), params)
   np.testing.assert_array_equal(upd['vision']['w'], 0.0)
   # clipping: a huge gradient gives an Adam step of ~lr, not more
@@ -102,7 +102,7 @@ def test_flat_optimizer_same_updates_as_leaf_by_leaf():
     out = {}
     for flat in (False, True):
       cf = dataclasses.replace(c, flat_optimizer=flat)
-      tx = ts.make_optimizer(cf, params)
+      tx = optim.make_optimizer(cf, params)
       p, st = params, tx.init(params)
       for k in range(4):
         g = jax.tree.map(lambda x, k=k: jnp.sin(x * (k + 1)) * (3.0 if k == 0 else 0.1), p)
