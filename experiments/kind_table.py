@@ -18,7 +18,7 @@ generator's houses turns the wrong way in the mirror (its same-side share falls 
 other side's).
 
   python -m experiments.kind_table --run-dir RUN --checkpoint latest --split val_unseen \\
-      --episodes 128 [--preset tiny] [--mirror] [--out FILE.json]
+      --episodes 128 [--preset tiny] [--max-steps T] [--mirror] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -94,6 +94,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
   p.add_argument('--episodes', type=int, default=32, help='the first N episodes of the split')
   p.add_argument('--preset', default=None, choices=sorted(training.SIM_PRESET),
                  help="sim preset (default: the one that renders the model's frame size)")
+  p.add_argument('--max-steps', type=int, default=None, help='step cap; default: the sim preset')
   p.add_argument('--seed', type=int, default=0, help='episode sampling and the rollouts\' key')
   p.add_argument('--mirror', action='store_true',
                  help='the policy sees the mirrored world (frames flipped, sides swapped; MirroredView)')
@@ -101,11 +102,13 @@ def parse(argv: list[str]) -> argparse.Namespace:
   a = p.parse_args(argv)
   if a.episodes < 1:
     p.error(f'--episodes {a.episodes}: expected at least 1')
+  if a.max_steps is not None and a.max_steps < 1:
+    p.error(f'--max-steps {a.max_steps}: expected at least 1')
   return a
 
 
 def run(a: argparse.Namespace, log=print) -> dict:
-  policy, scfg = run_dirs.load_agent(a.run_dir, a.checkpoint, a.preset)
+  policy, scfg = run_dirs.load_agent(a.run_dir, a.checkpoint, a.preset, a.max_steps)
   ag, acfg = policy.agent, policy.agent.cfg.actions
   w = pipeline.worlds(a.split, list(range(a.episodes)), scfg, a.seed)
   view = ''
@@ -113,7 +116,7 @@ def run(a: argparse.Namespace, log=print) -> dict:
     ag, view = MirroredView(ag), ', mirrored view'
     w = w._replace(texts=[instructions.mirror_text(t) for t in w.texts])
   res = dict(policy=policy.name, source=policy.source, split=a.split, episodes=a.episodes, seed=a.seed,
-             mirror=bool(a.mirror))
+             mirror=bool(a.mirror), max_steps=scfg.max_steps)
   for who, beta in WHO:
     roll = pipeline.rollout_agent(ag, policy.params, w, scfg, jax.random.key(a.seed), beta=beta,
                                   keep_frames=False)

@@ -88,7 +88,10 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
     raise ValueError(f"instruction 'other' needs at least 2 episodes, got {len(w.texts)}")
   ag, params = policy.agent, policy.params
   tok, cfg = ag.tok, ag.cfg
-  job = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=max_branches))
+  # The scores read the answer tokens only: the rows carry no frame-head labels (a model trained
+  # with model.frame_aux_weight would ask for the expert's action labels, not kept here).
+  job = dataclasses.replace(job, model=dataclasses.replace(cfg, frame_aux_weight=0.0),
+                            run=dataclasses.replace(job.run, max_branches=max_branches))
   tp = sequence.Template.build(tok, cfg)
   d = pipeline.collect_oracle(w, job.sim)
   fields = training.leg_fields(w, d)

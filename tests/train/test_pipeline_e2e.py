@@ -14,7 +14,9 @@ from experiments import train as train_entry
 from navid_jax import actions, data, model, sequence, tblog, train_state
 from sim import instructions
 
-OVR = dict(sim=dict(max_steps=40),
+# The runs train the frame head too (model.frame_aux_weight, as the recipes of RESULTS.md do):
+# one compiled train step serves test_frame_aux_weight_labels_the_query_frames_and_trains.
+OVR = dict(sim=dict(max_steps=40), model=dict(frame_aux_weight=0.5),
            # constant lr after its 1 warm-up step: test_loss_falls_on_collected_data reuses this
            # config's compiled train step (no compile of its own) for 12 steps
            train=dict(total_steps=4, warmup_steps=1, end_lr_frac=1.0, eval_every=4, save_every=2, batch_size=2,
@@ -138,7 +140,7 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
   (-1 at frame 0 and on padding), and the loss reads it."""
   from navid_jax import sequence
   a, *_ = runs
-  job = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True)))
+  job = training.make_job('tiny', str(a), **dict(OVR, model=dict(OVR['model'], prev_action=True)))
   tok = train_state.load_tokenizer(a)
   ds = data.Dataset(os.path.join(a, 'data'))
   batch, _ = batches.build_batch(job, tok, sequence.Template.build(tok, job.model), ds, [0, 1], 0, 16)
@@ -161,7 +163,7 @@ def test_prev_action_batches_carry_the_executed_primitives(runs):
   without = float(loss(params, jax.tree.map(jnp.asarray, batch._replace(prev=np.full_like(batch.prev, -1)))))
   assert np.isfinite(with_prev) and abs(with_prev - without) > 1e-5
   # run.prev_dropout: a share of the frames blanked, the rest unchanged, the same at the same step
-  drop = training.make_job('tiny', str(a), **dict(OVR, model=dict(prev_action=True),
+  drop = training.make_job('tiny', str(a), **dict(OVR, model=dict(OVR['model'], prev_action=True),
                                                   run=dict(OVR['run'], prev_dropout=0.5)))
   tp = sequence.Template.build(tok, drop.model)
   got = [batches.build_batch(drop, tok, tp, ds, [0, 1], 0, 16)[0].prev for _ in range(2)]
@@ -345,7 +347,7 @@ def test_failed_evaluation_keeps_the_trained_steps(tmp_path, runs, monkeypatch):
 
 def test_an_agent_the_config_refuses_fails_before_collecting(tmp_path):
   """The step cap needs more positions than llm.max_len: the run says so before it collects."""
-  job = training.make_job('tiny', str(tmp_path), **dict(OVR, model=dict(llm=dict(max_len=256))))
+  job = training.make_job('tiny', str(tmp_path), **dict(OVR, model=dict(OVR['model'], llm=dict(max_len=256))))
   with pytest.raises(ValueError, match=r'max_steps=40 needs positions up to \d+, beyond llm.max_len=256'):
     training.run(job, log=lambda s: None)
   assert not os.path.exists(os.path.join(tmp_path, 'data'))
@@ -410,7 +412,8 @@ def test_progress_packs_answer_with_the_clause_of_the_current_leg(runs):
 def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
   """`experiments.progress_eval`: a clause's score in a pack of many branches equals its
   score alone (summed answer log-probability); the pick is the best-scored clause; the
-  time-only ceiling and chance are what their definitions give."""
+  time-only ceiling and chance are what their definitions give. The runs' model has a frame
+  head, whose labels the expert's rollout here does not give: the scoring rows carry none."""
   from experiments import progress_eval, run_dirs
   from navid_jax import sequence
   a = runs[0]
@@ -433,7 +436,8 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
               leg=fields['leg'][0, :n], clauses=fields['clauses'][0])
   ins = tok.encode_instruction(w.texts[0], cfg.max_instruction_len)
   branches, keys = progress_eval.candidate_branches(tok, tp, traj, ins)
-  jb = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=8))
+  jb = dataclasses.replace(job, model=dataclasses.replace(cfg, frame_aux_weight=0.0),
+                           run=dataclasses.replace(job.run, max_branches=8))
   fn = progress_eval._score_fn(cfg)
   many, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
   alone, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
@@ -585,9 +589,13 @@ def test_kind_table_of_a_trained_run(runs, tmp_path, capsys):
   from experiments import kind_table
   _, b, _, _, _ = runs
   out = tmp_path / 'kinds.json'
-  assert kind_table.main(['--run-dir', str(b), '--checkpoint', '4', '--episodes', '2', '--out', str(out)]) == 0
+  # the runs' step cap: training's evaluation's compiled rollout serves both tables
+  cap = str(OVR['sim']['max_steps'])
+  assert kind_table.main(['--run-dir', str(b), '--checkpoint', '4', '--episodes', '2', '--max-steps', cap,
+                          '--out', str(out)]) == 0
   res = json.loads(out.read_text())
   assert res['source']['step'] == 4 and 'the expert driving' in capsys.readouterr().out
+  assert res['max_steps'] == OVR['sim']['max_steps']
   for who in ('expert', 'agent'):
     table, summ = res[who]['table'], res[who]['summary']
     n = sum(row['queries'] for row in table.values())
@@ -598,6 +606,8 @@ def test_kind_table_of_a_trained_run(runs, tmp_path, capsys):
     kind_table.main(['--run-dir', str(tmp_path / 'nothing'), '--episodes', '2'])
   with pytest.raises(SystemExit):
     kind_table.main(['--run-dir', str(b), '--episodes', '0'])
+  with pytest.raises(SystemExit):
+    kind_table.main(['--run-dir', str(b), '--max-steps', '0'])
 
 
 def test_row_loss_of_a_trained_run(runs, tmp_path, capsys):
@@ -666,12 +676,13 @@ def test_side_probe_reads_a_checkpoints_frame_tokens(runs):
     side_probe.checkpoint_features(str(b), 4, np.zeros((2, 8, 8, 3), np.uint8))
 
 
-def test_frame_aux_weight_labels_the_query_frames_and_trains(runs, tmp_path):
-  """model.frame_aux_weight > 0: each row's frame labels are the expert's action kind at its
-  query frames and -1 elsewhere (mirrored rows too); a run with it trains and logs the frame
-  head's loss beside the answer loss."""
+def test_frame_aux_weight_labels_the_query_frames_and_trains(runs):
+  """model.frame_aux_weight > 0 (the runs' config): each row's frame labels are the expert's
+  action kind at its query frames and -1 elsewhere (mirrored rows too); at 0 there are none.
+  The runs trained with it and logged the frame head's loss beside the answer loss."""
   _, b, _, _, _ = runs
-  job = dataclasses.replace(_job(b), model=dataclasses.replace(_job(b).model, frame_aux_weight=0.5))
+  job = _job(b)
+  assert job.model.frame_aux_weight == 0.5
   tok = train_state.load_tokenizer(b)
   tp = sequence.Template.build(tok, job.model)
   ds = data.Dataset(os.path.join(b, 'data'), job.model.actions)
@@ -684,11 +695,11 @@ def test_frame_aux_weight_labels_the_query_frames_and_trains(runs, tmp_path):
       q = np.nonzero(tr['query'])[0]
       want[q] = actions.kinds_of(tr['action'][q])
       np.testing.assert_array_equal(bt.frame_kind[j], want)
-  assert _job(b).model.frame_aux_weight == 0 and batches.build_batch(_job(b), tok, tp, ds, [0], step=3)[0].frame_kind is None
-  c = tmp_path / 'aux'
-  _copy_run_inputs(b, c)
-  ovr = dict(OVR, model=dict(frame_aux_weight=0.5), train=dict(OVR['train'], total_steps=2, eval_every=2))
-  res = training.run(training.make_job('tiny', str(c), **ovr), lambda *_: None)
-  recs = [json.loads(l) for l in open(os.path.join(c, 'log.jsonl')) if '"frame_loss"' in l]
-  assert recs and all(np.isfinite(r['frame_loss']) and r['loss'] > r['answer_loss'] for r in recs)
-  assert 0 <= res['sr'] <= 1
+  plain = dataclasses.replace(job, model=dataclasses.replace(job.model, frame_aux_weight=0.0))
+  assert batches.build_batch(plain, tok, tp, ds, [0], step=3)[0].frame_kind is None
+  for run_dir in runs[:2]:
+    recs = [json.loads(l) for l in open(os.path.join(run_dir, 'log.jsonl')) if '"loss"' in l]
+    assert {1, 2, 3, 4} <= {r['step'] for r in recs}   # run A: also the DAgger round's step 5
+    assert all(np.isfinite(r['frame_loss']) and 0 <= r['frame_acc'] <= 1 and r['loss'] > r['answer_loss']
+               for r in recs)
+  assert [s for s, _ in tblog.read_scalars(str(b))['train/frame_loss']] == [1, 2, 3, 4]
