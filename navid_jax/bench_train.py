@@ -296,6 +296,18 @@ def _row(base: Row, stats: Row, tm: dict, fl: dict, peak: float, metrics: dict) 
               loss=float(metrics['loss']), flops=fl)
 
 
+def device_peak_gib(dev) -> float | None:
+  """The device allocator's peak bytes in use since the process started, in GiB (None where
+  the backend keeps no such count, as the CPU's): the headroom of the largest step run so far."""
+  try:
+    st = dev.memory_stats()
+  except Exception:  # noqa: BLE001  (a backend without the call)
+    return None
+  if not st or 'peak_bytes_in_use' not in st:
+    return None
+  return st['peak_bytes_in_use'] / 2 ** 30
+
+
 def _error_row(base: Row, e: BaseException) -> Row:
   return dict(base, error=f'{type(e).__name__}: {e}'[:2000], trace=traceback.format_exc(limit=6)[-3000:])
 
@@ -304,7 +316,7 @@ def _emit(row: Row) -> Row:
   """Print one row as soon as it is measured (flushed: a bench killed by a time limit keeps
   what it measured in its log); returns it."""
   keys = ('preset', 'mode', 'bucket', 'batch', 'seq_len', 'step_ms', 'samples_per_s', 'attention', 'attn_block',
-          'mfu_pct', 'mfu_useful_pct', 'error')
+          'mfu_pct', 'mfu_useful_pct', 'peak_mem_gib', 'error')
   print('row: ' + '  '.join(f'{k}={_cell(row[k])[:160]}' for k in keys if k in row), flush=True)
   return row
 
@@ -372,6 +384,7 @@ def bench_preset(name: str, cfg: NaVidConfig, args: argparse.Namespace, peak: fl
     tm, state, met = time_steps(step, state, batch, args.iters, args.warmup)
     fl = step_flops(cfg, counts, args.batch, stats['seq_len'], stats['frames'], dens, plan['computed_density'])
     row = _row(base, dict(stats, **plan, mask_density=dens), tm, fl, peak, met)
+    row['peak_mem_gib'] = device_peak_gib(dev)   # the process's peak so far: this step's, as it runs first
     if getattr(args, 'profile', False):
       box = {'state': state}
 

@@ -244,7 +244,25 @@ def test_real_train_step_end_to_end(tmp_path):
   assert not [r.get('error') for r in rows if 'error' in r]
   packed = [r for r in rows if r['mode'] == 'packed' and 'loss' in r]
   assert packed and all(np.isfinite(r['loss']) and r['samples_per_s'] > 0 for r in packed)
+  assert all(r['peak_mem_gib'] is None for r in packed)   # the CPU keeps no allocator peak
   assert res['summary']['tiny']['speedup'] is None   # no per-sample pass to compare with
+
+
+def test_device_peak_memory_in_gib():
+  class Dev:
+    def __init__(self, stats):
+      self.stats = stats
+
+    def memory_stats(self):
+      if isinstance(self.stats, Exception):
+        raise self.stats
+      return self.stats
+  assert bench_train.device_peak_gib(Dev({'peak_bytes_in_use': 3 * 2 ** 30, 'bytes_in_use': 1})) == 3.0
+  assert bench_train.device_peak_gib(Dev(None)) is None
+  assert bench_train.device_peak_gib(Dev({'bytes_in_use': 5})) is None
+  assert bench_train.device_peak_gib(Dev(NotImplementedError('no stats'))) is None
+  if jax.devices()[0].platform == 'cpu':
+    assert bench_train.device_peak_gib(jax.devices()[0]) is None
 
 
 def test_base_mfu_goal_counts_computed_pairs():
