@@ -25,20 +25,11 @@ import sys
 
 import numpy as np
 
+from experiments.compare_evals import read_episodes
 from navid_jax import actions
 
 NAMES = {actions.STOP: 'stop', actions.FORWARD: 'forward', actions.LEFT: 'left', actions.RIGHT: 'right'}
 SHORT_OF = 0.9   # a stop before this share of the expert's track is a stop short
-
-
-def load_episodes(eval_dir: str) -> dict[str, dict]:
-  """{episode_id: record} of an evaluation directory's episodes.jsonl."""
-  path = os.path.join(eval_dir, 'episodes.jsonl')
-  if not os.path.exists(path):
-    raise FileNotFoundError(f'{path!r} does not exist: expected the output directory of python -m '
-                            'experiments.evaluate (its episodes.jsonl)')
-  with open(path, encoding='utf-8') as f:
-    return {r['episode_id']: r for r in map(json.loads, f)}
 
 
 def _first(rec: dict) -> int:
@@ -90,7 +81,7 @@ def compare_split(agent: dict[str, dict], expert: dict[str, dict], ids: list[str
 
 def compare(agent_dir: str, expert_dir: str, radius: float = 1.0, off_route: float = 1.0) -> dict:
   """Per split: `compare_split` of the episodes both evaluations hold (same instruction)."""
-  agent, expert = load_episodes(agent_dir), load_episodes(expert_dir)
+  agent, expert = read_episodes(agent_dir), read_episodes(expert_dir)
   r = str(float(radius))
   shared = [k for k in agent if k in expert]
   if not shared:
