@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navid_jax import bench_train, model, sequence, train_state
+from navid_jax import bench_train, bench_train_data, model, sequence, train_state
 from navid_jax.config import get_config
 
 SMALL = ['--presets', 'tiny', '--batch', '1', '--iters', '1', '--warmup', '0', '--traj-len', '8',
@@ -38,10 +38,10 @@ def stub_step(monkeypatch):
 
 
 def test_query_steps_and_bad_values():
-  st = bench_train.query_steps(64, 25)
+  st = bench_train_data.query_steps(64, 25)
   assert len(st) == 25 and st[0] == 0 and st[-1] == 63 and st == sorted(set(st))
   with pytest.raises(ValueError, match='queries must be in .*got 9'):
-    bench_train.query_steps(8, 9)
+    bench_train_data.query_steps(8, 9)
   with pytest.raises(SystemExit):
     bench_train.parse_args(['--presets', 'nope'])
   with pytest.raises(SystemExit):
@@ -53,11 +53,11 @@ def test_query_steps_and_bad_values():
 
 def test_batches():
   cfg = get_config('tiny')
-  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tok = bench_train_data.synthetic_tokenizer(cfg.llm.vocab_size)
   tp = sequence.Template.build(tok, cfg)
-  trajs = bench_train.synthetic_trajectories(tok, cfg, 2, 8, 3, 8)
+  trajs = bench_train_data.synthetic_trajectories(tok, cfg, 2, 8, 3, 8)
   key = jax.random.key(0)
-  b, st = bench_train.packed_batch(tp, cfg, trajs, key, 64)
+  b, st = bench_train_data.packed_batch(tp, cfg, trajs, key, 64)
   assert st['seq_len'] % 64 == 0 and b.meta.ids.shape == (2, st['seq_len'])
   assert b.frames.shape[:2] == (2, 8) and b.frames.dtype == jnp.uint8 and st['samples_per_step'] == 6
   # loss weights: each branch's answer-predicting tokens sum to 1
@@ -65,11 +65,11 @@ def test_batches():
   d = bench_train.mask_density(b.meta, cfg.history_capacity)
   assert 0 < d < 0.5  # branches do not see each other: most of the dense mask is empty
   most = int(np.max(np.sum(np.asarray(b.meta.target) >= 0, -1)))
-  bench_train.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most), trajs, key, 64)
+  bench_train_data.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most), trajs, key, 64)
   with pytest.raises(ValueError, match=f'loss_targets={most - 1}: a packed row has {most} target'):
-    bench_train.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most - 1), trajs, key, 64)
+    bench_train_data.packed_batch(tp, dataclasses.replace(cfg, loss_targets=most - 1), trajs, key, 64)
   samples = [(trajs[0], 0), (trajs[1], 2)]
-  b2, st2 = bench_train.per_sample_batch(tp, cfg, samples, key, 64)
+  b2, st2 = bench_train_data.per_sample_batch(tp, cfg, samples, key, 64)
   assert b2.frames.shape[:2] == (2, 8) and st2['t_max'] == 7 and st2['samples_per_step'] == 2
   assert np.isclose(float(jnp.sum(b2.meta.loss_w * (b2.meta.target >= 0))), 2.0)
 
@@ -95,10 +95,10 @@ def test_attention_plan():
   """The row says how the forward computes attention: dense (every pair), or blocked with
   its block and K and the share of the [T, T] pairs computed, which covers the allowed ones."""
   cfg = get_config('tiny')
-  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tok = bench_train_data.synthetic_tokenizer(cfg.llm.vocab_size)
   tp = sequence.Template.build(tok, cfg)
-  trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
-  b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
+  trajs = bench_train_data.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
+  b, st = bench_train_data.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
   dense = bench_train.variant_config(cfg, 'dense')
   assert bench_train.attention_plan(dense, b.meta, st['frames']) == dict(attention='dense', computed_density=1.0)
   p = bench_train.attention_plan(bench_train.variant_config(cfg, 'blocked:16'), b.meta, st['frames'])
@@ -174,10 +174,10 @@ def test_each_variant_traces_its_own_program():
   with cfg static traces dense, blocked and dense again as distinct programs (the blocked
   one holds a cond per LLM layer, the dense one none), and the second dense is a cache hit."""
   cfg = get_config('tiny')
-  tok = bench_train.synthetic_tokenizer(cfg.llm.vocab_size)
+  tok = bench_train_data.synthetic_tokenizer(cfg.llm.vocab_size)
   tp = sequence.Template.build(tok, cfg)
-  trajs = bench_train.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
-  b, st = bench_train.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
+  trajs = bench_train_data.synthetic_trajectories(tok, cfg, 1, 24, 6, 8)
+  b, st = bench_train_data.packed_batch(tp, cfg, trajs, jax.random.key(0), 64)
   params = model.abstract_params(cfg)
   traced = []
 
