@@ -148,12 +148,15 @@ def row_pack(job: Job, tp, branches: list, rng: np.random.Generator | None = Non
   return packs[0]
 
 
-def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple[model.Batch, int]:
+def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None,
+               frame_labels: bool = True) -> tuple[model.Batch, int]:
   """`build_batch` from (trajectory, instruction ids, branches) per row: one pack of the
   row's branches (`row_pack`, with the row's generator from `rngs`), its frames padded to
   f_pad, the instructions padded. With `rngs` (one generator a row) and
   run.prev_dropout > 0, each frame's previous primitive is blanked with that chance;
-  without them, none is. With model.loss_targets, a row with more targets is refused."""
+  without them, none is. With model.loss_targets, a row with more targets is refused. With
+  model.frame_aux_weight, the frame head's labels from the trajectories' action labels, unless
+  not `frame_labels` (rows that are scored, not trained on, need no labels)."""
   cfg = job.model
   f_pad = f_pad or job.sim.max_steps
   metas, frames, prev, kinds = [], [], [], []
@@ -169,7 +172,7 @@ def rows_batch(job: Job, tp, rows, f_pad: int | None = None, rngs=None) -> tuple
       if rngs is not None and job.run.prev_dropout > 0:
         pv[:n][rngs[j].random(n) < job.run.prev_dropout] = -1
       prev.append(pv)
-    if cfg.frame_aux_weight > 0:
+    if cfg.frame_aux_weight > 0 and frame_labels:
       fk = np.full((f_pad,), -1, np.int32)
       q = np.asarray(traj['query'][:n], bool)
       fk[:n][q] = actions.kinds_of(np.asarray(traj['action'][:n])[q], cfg.actions)

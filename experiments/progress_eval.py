@@ -88,10 +88,7 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
     raise ValueError(f"instruction 'other' needs at least 2 episodes, got {len(w.texts)}")
   ag, params = policy.agent, policy.params
   tok, cfg = ag.tok, ag.cfg
-  # The scores read the answer tokens only: the rows carry no frame-head labels (a model trained
-  # with model.frame_aux_weight would ask for the expert's action labels, not kept here).
-  job = dataclasses.replace(job, model=dataclasses.replace(cfg, frame_aux_weight=0.0),
-                            run=dataclasses.replace(job.run, max_branches=max_branches))
+  job = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=max_branches))
   tp = sequence.Template.build(tok, cfg)
   d = pipeline.collect_oracle(w, job.sim)
   fields = training.leg_fields(w, d)
@@ -117,7 +114,7 @@ def evaluate(policy, job: training.Job, w: pipeline.Worlds, instruction: str = '
   for i in range(0, len(rows), rows_per_call):
     chunk = rows[i:i + rows_per_call]
     chunk = chunk + [chunk[-1]] * (rows_per_call - len(chunk))    # fixed shape: one compile
-    batch, _ = batches.rows_batch(job, tp, [r for r, _ in chunk])
+    batch, _ = batches.rows_batch(job, tp, [r for r, _ in chunk], frame_labels=False)  # scored: answers only
     out, cnt = (np.asarray(x) for x in fn(params, jax.device_put(batch), max_branches))
     for j, (_, (b, keys)) in enumerate(chunk):
       for k, key in enumerate(keys):

@@ -413,7 +413,8 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
   """`experiments.progress_eval`: a clause's score in a pack of many branches equals its
   score alone (summed answer log-probability); the pick is the best-scored clause; the
   time-only ceiling and chance are what their definitions give. The runs' model has a frame
-  head, whose labels the expert's rollout here does not give: the scoring rows carry none."""
+  head, whose labels the expert's rollout here does not give: the scoring rows carry none
+  (`rows_batch(..., frame_labels=False)`)."""
   from experiments import progress_eval, run_dirs
   from navid_jax import sequence
   a = runs[0]
@@ -436,11 +437,11 @@ def test_progress_eval_scores_each_clause_as_its_own_pack_would(runs):
               leg=fields['leg'][0, :n], clauses=fields['clauses'][0])
   ins = tok.encode_instruction(w.texts[0], cfg.max_instruction_len)
   branches, keys = progress_eval.candidate_branches(tok, tp, traj, ins)
-  jb = dataclasses.replace(job, model=dataclasses.replace(cfg, frame_aux_weight=0.0),
-                           run=dataclasses.replace(job.run, max_branches=8))
+  jb = dataclasses.replace(job, model=cfg, run=dataclasses.replace(job.run, max_branches=8))
   fn = progress_eval._score_fn(cfg)
-  many, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2)
-  alone, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2)
+  many, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[:4])] * 2, frame_labels=False)
+  alone, _ = batches.rows_batch(jb, tp, [(traj, ins, branches[2:3])] * 2, frame_labels=False)
+  assert many.frame_kind is None and cfg.frame_aux_weight > 0
   (s_many, n_many), (s_alone, n_alone) = (tuple(np.asarray(x) for x in fn(policy.params, r, 8)) for r in (many, alone))
   np.testing.assert_allclose(s_many[0, 2], s_alone[0, 0], rtol=1e-4, atol=1e-4)
   assert s_many[0, 4:].max() == 0 and (s_many[0, :4] < 0).all()
