@@ -55,16 +55,19 @@ def test_first_turns_and_route_figures(dirs, capsys):
   assert v['failures_on_route'] == 2 and v['stopped_short_on_route'] == 1
   # covered before leaving: 0.25 (stopped at 1 m), 0.5 (left at 2 m), 0.9375 (3.75 m)
   assert v['covered_median_failures'] == pytest.approx(0.5)
+  assert v['left_at_median'] == 7 and v['left_after_window'] is None   # episode 2: (2, 1.5) is 1.5 m off
+  assert route_compare.compare(a, e, window=6)['splits']['val_unseen']['left_after_window'] == 1
+  assert route_compare.compare(a, e, window=7)['splits']['val_unseen']['left_after_window'] == 0
   assert route_compare.main(['--agent', a, '--expert', e, '--out', str(tmp / 'rc.json')]) == 0
   assert '| val_unseen | 4 | 25.0% | 0 / 2 / 2 | 1 / 2 / 1 | 50.0% |' in capsys.readouterr().out
   assert json.loads((tmp / 'rc.json').read_text())['splits']['val_unseen']['failures_on_route'] == 2
 
 
 def test_route_progress_of_one_track():
-  left, covered, end = route_compare.route_progress(ROUTE[:9], ROUTE, 1.0)
-  assert not left and covered == pytest.approx(0.5) and end == pytest.approx(0.5)
-  left, covered, _ = route_compare.route_progress([[0, 0, 0], [0, 2.0, 0]], ROUTE, 1.0)
-  assert left and covered == 0.0
+  left, covered, end, at = route_compare.route_progress(ROUTE[:9], ROUTE, 1.0)
+  assert not left and covered == pytest.approx(0.5) and end == pytest.approx(0.5) and at == -1
+  left, covered, _, at = route_compare.route_progress([[0, 0, 0], [0, 2.0, 0]], ROUTE, 1.0)
+  assert left and covered == 0.0 and at == 1
 
 
 def test_bad_inputs_are_named(dirs, tmp_path, capsys):
@@ -79,6 +82,8 @@ def test_bad_inputs_are_named(dirs, tmp_path, capsys):
     route_compare.compare(apart, e)
   with pytest.raises(ValueError, match='--radius 2.0'):
     route_compare.compare(a, e, radius=2.0)
+  with pytest.raises(ValueError, match='--window 0'):
+    route_compare.compare(a, e, window=0)
   assert route_compare.main(['--agent', str(tmp / 'nothing'), '--expert', e]) == 2
   assert 'episodes.jsonl' in capsys.readouterr().err
   with pytest.raises(SystemExit):
