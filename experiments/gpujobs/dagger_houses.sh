@@ -4,8 +4,9 @@
 # DAgger rounds with the train scene pool raised to 65,536: the oracle episodes 0..8,191 keep their
 # houses (a scene depends on its index only, sim/episodes.py split_keys), round r's episodes
 # (8,192 + ...) are drawn in houses 8,192 and up, never seen. Then both splits, 500 episodes each.
-# A call that finds the rounds done only evaluates; one stopped by LIMIT_S resumes on the next call
-# (carry $OUT/dagger_houses.tgz in .gpujobs/carry/, as for houses.sh).
+# The rounds must finish in one call: $OUT/dagger_houses.tgz holds the checkpoints, not the DAgger
+# rounds' data shards (hundreds of MB), so a call that finds a carried run stopped mid-DAgger refuses
+# to go on without them; one that finds the rounds done (carry the tgz in .gpujobs/carry/) evaluates.
 source "$(dirname "$0")/env.sh" || exit 1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 PY=${PY:-python3}
@@ -26,6 +27,15 @@ fi
 rounds_done() {  # rounds recorded in dagger.json
   $PY -c "import json,sys; print(len(json.load(open(sys.argv[1]))['rounds']))" runs/$NAME/dagger.json 2>/dev/null || echo 0
 }
+last_step() {  # the newest checkpoint's step, 0 if none
+  ls runs/$NAME/checkpoints 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 | grep . || echo 0
+}
+if [ "$(rounds_done)" -lt $ROUNDS ] && [ "$(last_step)" -gt $STEPS ] && [ ! -e runs/$NAME/data/index.json ]; then
+  echo "runs/$NAME is at step $(last_step), past the source's $STEPS, without its DAgger data (a carried" \
+       "checkpoint): going on would train without the earlier rounds' shards. Start over (remove" \
+       ".gpujobs/carry/dagger_houses.tgz) with a larger LIMIT_S, or fewer ROUNDS / PER_ROUND." >&2
+  exit 1
+fi
 if [ "$(rounds_done)" -lt $ROUNDS ]; then
   echo "dagger $NAME (sim.num_train_scenes=$POOL) from round $(($(rounds_done) + 1)) of $ROUNDS"
   timeout $((LIMIT_S + 100)) $PY -m experiments.dagger --preset tiny --run-dir runs/$NAME --rounds $ROUNDS \
