@@ -12,14 +12,9 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 PY=${PY:-python3}
 SRC_TGZ=${SRC_TGZ:-experiments/checkpoints/h8k_step8000.tgz}; SRC=${SRC:-h8k}  # the run it starts from
 NAME=${NAME:-h8kd}; POOL=${POOL:-65536}
-EPISODES=${EPISODES:-8192}; STEPS=${STEPS:-8000}     # the source run's oracle episodes and steps
+source experiments/gpujobs/recipe.sh   # RECIPE and the source run's EPISODES, STEPS (WARMUP, EXTRA)
 ROUNDS=${ROUNDS:-4}; PER_ROUND=${PER_ROUND:-512}; ROUND_STEPS=${ROUND_STEPS:-500}
 LIMIT_S=${LIMIT_S:-440}; EVAL_EPISODES=${EVAL_EPISODES:-500}
-RECIPE="run.train_episodes=$EPISODES train.total_steps=$STEPS train.warmup_steps=${WARMUP:-100} train.batch_size=16
-  train.eval_every=100000 train.save_every=500 run.collect_batch=256 run.reasoning_ratio=0 run.qa_ratio=0
-  run.agree_train_episodes=0 run.eval_episodes=32 run.max_branches=12 model.prev_action=true
-  model.vision.stem=conv model.frame_aux_weight=0.25 model.frame_aux_pool=mean run.prev_dropout=0.5
-  sim.num_train_scenes=$POOL ${EXTRA:-}"
 if [ ! -d runs/$NAME ]; then
   tmp=$(mktemp -d) && tar -xzf "$SRC_TGZ" -C "$tmp" && chmod -R u+w "$tmp" && mv "$tmp/$SRC" runs/$NAME || exit 1
   echo "runs/$NAME: $SRC_TGZ's $SRC"
@@ -27,11 +22,8 @@ fi
 rounds_done() {  # rounds recorded in dagger.json
   $PY -c "import json,sys; print(len(json.load(open(sys.argv[1]))['rounds']))" runs/$NAME/dagger.json 2>/dev/null || echo 0
 }
-last_step() {  # the newest checkpoint's step, 0 if none
-  ls runs/$NAME/checkpoints 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 | grep . || echo 0
-}
-if [ "$(rounds_done)" -lt $ROUNDS ] && [ "$(last_step)" -gt $STEPS ] && [ ! -e runs/$NAME/data/index.json ]; then
-  echo "runs/$NAME is at step $(last_step), past the source's $STEPS, without its DAgger data (a carried" \
+if [ "$(rounds_done)" -lt $ROUNDS ] && [ "$(last_step runs/$NAME)" -gt $STEPS ] && [ ! -e runs/$NAME/data/index.json ]; then
+  echo "runs/$NAME is at step $(last_step runs/$NAME), past the source's $STEPS, without its DAgger data (a carried" \
        "checkpoint): going on would train without the earlier rounds' shards. Start over (remove" \
        ".gpujobs/carry/dagger_houses.tgz) with a larger LIMIT_S, or fewer ROUNDS / PER_ROUND." >&2
   exit 1
@@ -39,7 +31,7 @@ fi
 if [ "$(rounds_done)" -lt $ROUNDS ]; then
   echo "dagger $NAME (sim.num_train_scenes=$POOL) from round $(($(rounds_done) + 1)) of $ROUNDS"
   timeout $((LIMIT_S + 100)) $PY -m experiments.dagger --preset tiny --run-dir runs/$NAME --rounds $ROUNDS \
-    --episodes-per-round $PER_ROUND --steps-per-round $ROUND_STEPS --set $RECIPE run.time_limit_s=$LIMIT_S \
+    --episodes-per-round $PER_ROUND --steps-per-round $ROUND_STEPS --set $RECIPE sim.num_train_scenes=$POOL run.time_limit_s=$LIMIT_S \
     > "$OUT/dagger_$NAME.log" 2>&1
   echo "dagger rc=$?"; tail -8 "$OUT/dagger_$NAME.log"
   cp runs/$NAME/log.jsonl "$OUT/log_$NAME.jsonl" 2>/dev/null; cp runs/$NAME/dagger.json "$OUT/" 2>/dev/null

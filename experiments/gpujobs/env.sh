@@ -17,5 +17,8 @@ mkdir -p runs
 for t in .gpujobs/carry/*.tgz; do
   [ -e "$t" ] && tar -xzf "$t" -C runs && echo "env.sh: unpacked $t into runs/"
 done
+last_step() {  # the newest checkpoint's step of run dir $1, 0 if none
+  ls "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 | grep . || echo 0
+}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2> /dev/null || echo "env.sh: no nvidia-smi (CPU)"
 ${PY:-python3} -c "import jax, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"

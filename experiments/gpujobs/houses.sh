@@ -5,16 +5,8 @@
 source "$(dirname "$0")/env.sh" || exit 1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 PY=${PY:-python3}
-STEPS=${STEPS:-8000}; EPISODES=${EPISODES:-8192}; LIMIT_S=${LIMIT_S:-440}  # these, WARMUP and EVAL_EPISODES
-EVAL_EPISODES=${EVAL_EPISODES:-500}                                          # are overridable for a smoke test
-RECIPE="run.train_episodes=$EPISODES train.total_steps=$STEPS train.warmup_steps=${WARMUP:-100} train.batch_size=16
-  train.eval_every=100000 train.save_every=500 run.collect_batch=256 run.reasoning_ratio=0 run.qa_ratio=0
-  run.agree_train_episodes=0 run.eval_episodes=32 run.max_branches=12 model.prev_action=true
-  model.vision.stem=conv model.frame_aux_weight=0.25 model.frame_aux_pool=mean run.prev_dropout=0.5
-  ${EXTRA:-}"  # EXTRA: more --set fields for every run (e.g. model.history_capacity=64)
-last_step() {  # the newest checkpoint's step of run dir $1, 0 if none
-  ls "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1 | grep . || echo 0
-}
+source experiments/gpujobs/recipe.sh   # RECIPE, EPISODES, STEPS (WARMUP, EXTRA)
+LIMIT_S=${LIMIT_S:-440}; EVAL_EPISODES=${EVAL_EPISODES:-500}   # overridable for a smoke test
 RUNS=${RUNS:-"h1k:1024 h8k:8192"}  # name:pool pairs; RUNS="h8k:8192" trains one alone (faster per run)
 todo=0
 for r in $RUNS; do [ "$(last_step runs/${r%%:*})" -ge $STEPS ] || todo=1; done

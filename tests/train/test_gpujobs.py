@@ -28,17 +28,20 @@ def _recipe(script: str) -> list[str]:
 
 
 def test_dagger_houses_recipe_is_houses_with_a_larger_pool():
-  sets = _recipe('dagger_houses.sh')
+  # One recipe for both (recipe.sh): the committed h8k checkpoint's run resumes under it.
+  for script in ('houses.sh', 'dagger_houses.sh'):
+    assert 'source experiments/gpujobs/recipe.sh' in (JOBS / script).read_text(), script
+  text = (JOBS / 'dagger_houses.sh').read_text()
+  assert '--set $RECIPE sim.num_train_scenes=$POOL ' in text
+  pool = dict(re.findall(r'(\w+)=\$\{\1:-([^}]*)\}', text))['POOL']
+  sets = _recipe('recipe.sh') + [f'sim.num_train_scenes={pool}']
   assert 'sim.num_train_scenes=65536' in sets and 'run.train_episodes=8192' in sets, sets
-  # The h8k recipe exactly, but for the pool: the committed checkpoint's run resumes under it.
-  assert sorted(x for x in sets if not x.startswith('sim.')) == sorted(
-      x for x in _recipe('houses.sh') if not x.startswith('sim.'))
   job = train.parse(['--preset', 'tiny', '--run-dir', '/tmp/x', '--set', *sets, 'run.time_limit_s=440'])
   assert job.sim.num_train_scenes == 65536 and job.train.total_steps == 8000
 
 
 def test_houses_recipe_is_valid():
-  sets = _recipe('houses.sh')
+  sets = _recipe('recipe.sh')
   assert 'train.total_steps=8000' in sets and 'run.train_episodes=8192' in sets, sets
   for pool in ('1024', '8192'):
     job = train.parse(['--preset', 'tiny', '--run-dir', '/tmp/x', '--set', *sets,
